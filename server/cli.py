@@ -1,0 +1,148 @@
+"""The ``scancell`` command line (typer).
+
+Long work shows a progress bar; errors from the libraries are printed as one
+clear line and exit with status 2 (bad input) or 1 (anything else).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
+
+from robot.errors import InvalidInputError, ScancellError, UnknownNameError
+
+app = typer.Typer(help="scancell: turn real objects into simulation assets.", no_args_is_help=True)
+sim_app = typer.Typer(help="The simulated scanning cell.", no_args_is_help=True)
+objects_app = typer.Typer(help="Generated demo objects.", no_args_is_help=True)
+app.add_typer(sim_app, name="sim")
+app.add_typer(objects_app, name="objects")
+
+console = Console(stderr=True)
+
+
+@contextmanager
+def _errors() -> Iterator[None]:
+    """Turn library errors into one readable line and an exit status."""
+    try:
+        yield
+    except (InvalidInputError, UnknownNameError, FileNotFoundError) as exc:
+        console.print(f"[bold red]error:[/] {exc}")
+        raise typer.Exit(2) from None
+    except ScancellError as exc:
+        console.print(f"[bold red]error:[/] {type(exc).__name__}: {exc}")
+        raise typer.Exit(1) from None
+
+
+@contextmanager
+def _progress(description: str) -> Iterator[Callable[[float, str], None]]:
+    """A rich progress bar; yields ``update(fraction, stage)``."""
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TaskProgressColumn(),
+        TextColumn("{task.fields[stage]}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    ) as progress:
+        task = progress.add_task(description, total=1.0, stage="")
+
+        def update(fraction: float, stage: str) -> None:
+            progress.update(task, completed=min(max(fraction, 0.0), 1.0), stage=stage)
+
+        yield update
+
+
+@objects_app.command("list")
+def objects_list() -> None:
+    """List the generated demo objects."""
+    from robot.sim.demo_objects import DEMO_OBJECTS
+
+    for name, spec in DEMO_OBJECTS.items():
+        typer.echo(f"{name:10s} {spec.mass_kg:.3f} kg  {spec.description}")
+
+
+@objects_app.command("make")
+def objects_make(
+    name: Annotated[str, typer.Argument(help="demo object name (see `scancell objects list`)")],
+    out: Annotated[Path, typer.Option("--out", help="folder to write <name>/<name>.obj|.mtl|.png into")],
+    seed: Annotated[int, typer.Option(help="texture and shape seed")] = 0,
+) -> None:
+    """Write a generated demo object as a textured OBJ (metres)."""
+    from robot.sim.demo_objects import generate_demo_object
+
+    with _errors():
+        path = generate_demo_object(name, out, seed=seed)
+    typer.echo(str(path))
+
+
+@sim_app.command("capture")
+def sim_capture(
+    object_: Annotated[str, typer.Option("--object", help="demo object name or path to a textured mesh (m)")],
+    out: Annotated[Path, typer.Option("--out", help="dataset folder to create")],
+    mass_kg: Annotated[
+        float | None, typer.Option(help="object mass (kg); default: the demo object's, or from density")
+    ] = None,
+    density: Annotated[
+        float | None, typer.Option(help="object density (kg/m^3) when no mass is known")
+    ] = None,
+    noise: Annotated[bool, typer.Option(help="D415-like depth noise")] = True,
+    capture_hz: Annotated[float, typer.Option(help="capture rate in sim time (Hz)")] = 30.0,
+    seed: Annotated[int, typer.Option(help="random seed (noise, object texture)")] = 0,
+    overwrite: Annotated[bool, typer.Option(help="replace an existing dataset folder")] = False,
+) -> None:
+    """Scripted scan: pick the object from the stage with a top grasp, turn it in front of the camera, place it back."""
+    from robot.sim.scripted_capture import ScriptedCaptureConfig, run_scripted_capture
+
+    cfg = ScriptedCaptureConfig(
+        object_source=object_,
+        mass_kg=mass_kg,
+        density_kg_m3=density,
+        depth_noise=noise,
+        capture_hz=capture_hz,
+        seed=seed,
+    )
+    with _errors(), _progress(f"capture {object_}") as update:
+        result = run_scripted_capture(cfg, out, progress=update, overwrite=overwrite)
+    typer.echo(f"dataset:       {result.dataset_dir}")
+    typer.echo(f"contact sheet: {result.contact_sheet}")
+    typer.echo(f"frames: {result.n_frames}  sim: {result.sim_s:.1f} s  wall: {result.wall_s:.1f} s")
+
+
+@app.command("demo")
+def demo(
+    out: Annotated[Path, typer.Option(help="where demo outputs go")] = Path("data/demo"),
+    object_: Annotated[str, typer.Option("--object", help="demo object to scan")] = "box",
+) -> None:
+    """Run the scripted capture on a generated object and print where the dataset and picture are."""
+    from robot.sim.scripted_capture import ScriptedCaptureConfig, run_scripted_capture
+
+    target = out / f"scan_{object_}"
+    with _errors(), _progress(f"demo capture ({object_})") as update:
+        result = run_scripted_capture(
+            ScriptedCaptureConfig(object_source=object_), target, progress=update, overwrite=True
+        )
+    typer.echo("")
+    typer.echo(f"dataset:       {result.dataset_dir.resolve()}")
+    typer.echo(f"contact sheet: {result.contact_sheet.resolve()}")
+    typer.echo(f"frames: {result.n_frames}  sim: {result.sim_s:.1f} s  wall: {result.wall_s:.1f} s")
+
+
+def main() -> None:  # pragma: no cover - console entry
+    """Entry point used by ``python -m server.cli``."""
+    sys.exit(app())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
