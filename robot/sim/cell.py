@@ -58,9 +58,11 @@ class SimCellConfig:
         default_factory=lambda: {
             "scan": DepthNoiseConfig(baseline_m=0.055),
             "bin": DepthNoiseConfig(baseline_m=0.050),
+            "stage_left": DepthNoiseConfig(baseline_m=0.055),
+            "stage_right": DepthNoiseConfig(baseline_m=0.055),
         }
     )
-    """Depth noise per camera (D415 scan, D435 bin); cameras not listed get clean depth."""
+    """Depth noise per camera (D415 scan and stage cameras, D435 bin); cameras not listed get clean depth."""
     seed: int = 0
     """Seed of the depth-noise random generator."""
     home_q: tuple[float, ...] = HOME_Q

@@ -102,6 +102,14 @@ class SceneConfig:
         default_factory=lambda: CameraConfig("bin", (0.40, -0.80, 0.90), (0.40, -0.45, 0.04), f_px=615.0)
     )
     """RealSense-D435-like camera above and outside the input bin, looking down into it."""
+    stage_cameras: tuple[CameraConfig, ...] = field(
+        default_factory=lambda: (
+            CameraConfig("stage_left", (0.62, 0.50, 0.58), (0.55, 0.0, 0.17), f_px=616.0),
+            CameraConfig("stage_right", (0.62, -0.50, 0.58), (0.55, 0.0, 0.17), f_px=616.0),
+        )
+    )
+    """Workspace cameras (D415-like, the thesis' three static ones) that, with the scan camera, observe
+    the object on the stage from the front and both sides before a grasp."""
     arm_kp: tuple[float, ...] = (8000.0, 8000.0, 5000.0, 5000.0, 2000.0, 1500.0, 1000.0)
     """Position gains of the arm joints (N m/rad)."""
     arm_kv: tuple[float, ...] = (400.0, 400.0, 200.0, 200.0, 60.0, 40.0, 20.0)
@@ -267,6 +275,8 @@ def build_spec(config: SceneConfig | None = None) -> mujoco.MjSpec:
         light.diffuse, light.specular = [0.45, 0.45, 0.45], [0.1, 0.1, 0.1]
     _add_camera(spec, cfg.scan_camera, post_to_z=0.0)
     _add_camera(spec, cfg.bin_camera, post_to_z=None)
+    for cam in cfg.stage_cameras:
+        _add_camera(spec, cam, post_to_z=None)
     return spec
 
 

@@ -1,0 +1,350 @@
+"""A scripted scan in the digital twin: pick from the stage, turn in front of the camera, place back.
+
+This is the fixed script that predates the autonomous loop: the object is placed on
+the scanning stage by the script itself, so its pose is known by construction; it is
+picked with a top grasp across its narrower horizontal side, carried to the display
+pose in front of the scanning camera (gripper pointing down, the object's centre at
+the camera's target), turned 0 -> +165° -> -165° -> 0 about the wrist while frames
+are captured at ``capture_hz`` of sim time, and put back where it was.
+
+The frames go into a ScanDataset (:mod:`recon.dataset`) with the robot's knowledge
+per frame (joints, X_WG by kinematics, gripper width) and, apart under
+``ground_truth/``, the simulator's true object pose and masks.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from recon.dataset import FrameRecord, ScanDataset, ScanDatasetWriter, ScanMeta
+from recon.preview import contact_sheet
+from robot.arm_planner import ArmPlanner, ArmPlannerConfig
+from robot.cell import JointTrajectory, RGBDFrame
+from robot.collision import HeldObject
+from robot.errors import GraspError
+from robot.sim.arm import ARM_ACCELERATION_LIMITS, ARM_JOINTS, ARM_VELOCITY_LIMITS
+from robot.sim.cell import SimCell, SimCellConfig
+from robot.sim.ground_truth import object_pose, true_masks
+from robot.sim.object_asset import ObjectAsset
+from robot.sim.objects import prepare_object
+from robot.sim.scene import stage_pose
+from robot.transforms import invert, make_pose, transform_points
+
+Progress = Callable[[float, str], None]
+
+
+@dataclass
+class ScriptedCaptureConfig:
+    """Settings of :func:`run_scripted_capture`."""
+
+    object_source: str = "box"
+    """Demo object name or path of a textured mesh (metres)."""
+    mass_kg: float | None = None
+    """Object mass; default the demo object's, else from ``density_kg_m3``."""
+    density_kg_m3: float | None = None
+    """Density used when no mass is known."""
+    depth_noise: bool = True
+    """Apply the D415-like depth noise to the scanning camera."""
+    capture_hz: float = 30.0
+    """Capture rate in sim time (Hz)."""
+    grasp_force_n: float = 40.0
+    """Grip force (N)."""
+    grasp_depth_m: float = 0.045
+    """How far the fingertips reach below the object's top (capped by the finger length and object height)."""
+    approach_height_m: float = 0.10
+    """Height of the pre-grasp above the grasp, and of the lift."""
+    sweep_speed_rad_s: float = 1.5
+    """Peak wrist speed during the display turn."""
+    camera: str = "scan"
+    """Camera that records the scan."""
+    seed: int = 0
+    """Seed of the depth noise and of a demo object's texture."""
+    cell: SimCellConfig = field(default_factory=SimCellConfig)
+    """The simulated cell."""
+    contact_sheet_frames: int = 8
+    """Frames shown on the contact sheet."""
+
+
+@dataclass
+class CaptureResult:
+    """What a scripted capture produced and measured."""
+
+    dataset_dir: Path
+    contact_sheet: Path
+    n_frames: int
+    sim_s: float
+    """Sim time from the first motion to the end of the place (s)."""
+    wall_s: float
+    """Wall time of the whole capture (s)."""
+    display_sim_s: float
+    """Sim time of the wrist turn (s)."""
+    display_wall_s: float
+    """Wall time of the wrist turn, rendering and writing included (s)."""
+    follow_error_mm: float
+    """Largest displacement (mm) of any object point in the gripper frame during the turn (ground truth)."""
+    phase_sim_s: dict[str, float]
+    """Sim seconds per phase."""
+
+
+def top_grasp(
+    asset: ObjectAsset,
+    X_WO: NDArray[np.float64],
+    cfg: ScriptedCaptureConfig,
+    max_opening_m: float,
+    finger_length_m: float,
+) -> NDArray[np.float64]:
+    """``X_WG`` of a top-down grasp closing across the object's narrower horizontal side."""
+    p_W = transform_points(X_WO, np.asarray(asset.mesh.vertices))
+    lo, hi = p_W.min(axis=0), p_W.max(axis=0)
+    ext = hi - lo
+    close_along_x = ext[0] <= ext[1]
+    width = ext[0] if close_along_x else ext[1]
+    if width > max_opening_m - 0.01:
+        raise GraspError(
+            f"{asset.name} is {width * 1e3:.0f} mm across its narrower side; the gripper opens {max_opening_m * 1e3:.0f} mm"
+        )
+    depth = min(cfg.grasp_depth_m, finger_length_m - 0.01, 0.6 * ext[2])
+    y_axis = np.array([1.0, 0.0, 0.0]) if close_along_x else np.array([0.0, 1.0, 0.0])
+    x_axis = np.array([0.0, 0.0, -1.0])
+    R = np.stack([x_axis, y_axis, np.cross(x_axis, y_axis)], axis=1)
+    centre = (lo + hi) / 2
+    p = np.array([centre[0], centre[1], hi[2] - depth + finger_length_m])
+    return make_pose(R, p)
+
+
+class ScriptedCapture:
+    """The scripted scan in steps (:meth:`pick`, :meth:`to_display`, :meth:`display`, :meth:`place`).
+
+    :func:`run_scripted_capture` runs them in order; benchmarks call them one by one.
+    """
+
+    def __init__(self, cfg: ScriptedCaptureConfig, progress: Progress | None = None) -> None:
+        self.cfg = cfg
+        self.report: Progress = progress or (lambda f, s: None)
+        self.report(0.0, "preparing object")
+        self.asset = prepare_object(
+            cfg.object_source, mass_kg=cfg.mass_kg, density_kg_m3=cfg.density_kg_m3, seed=cfg.seed
+        )
+        cell_cfg = cfg.cell
+        cell_cfg.seed = cfg.seed
+        if cfg.camera in cell_cfg.depth_noise:
+            cell_cfg.depth_noise[cfg.camera].enabled = cfg.depth_noise
+        self.X_WO_placed = stage_pose(cell_cfg.scene, self.asset)
+        self.geometry = cell_cfg.scene.gripper
+        self.X_WG_grasp = top_grasp(
+            self.asset, self.X_WO_placed, cfg, self.geometry.max_opening_m, self.geometry.finger_length_m
+        )
+        self.X_WG_pre = self.X_WG_grasp.copy()
+        self.X_WG_pre[2, 3] += cfg.approach_height_m
+        self.cell = SimCell(cell_cfg, objects=[(self.asset, self.X_WO_placed)])
+        self.cell.settle(0.3)
+        self.planner = ArmPlanner(
+            self.cell.model,
+            self.cell.data.qpos,
+            ArmPlannerConfig(
+                ARM_JOINTS,
+                ARM_VELOCITY_LIMITS,
+                ARM_ACCELERATION_LIMITS,
+                sweep_speed_rad_s=cfg.sweep_speed_rad_s,
+            ),
+        )
+        self.phases: dict[str, float] = {}
+        self.t_start = self.cell.time_s()
+        self.held: HeldObject | None = None
+        self.X_GO: NDArray[np.float64] | None = None
+
+    def close(self) -> None:
+        """Free the simulator and its renderer."""
+        self.cell.close()
+
+    def _run(self, phase: str, traj: JointTrajectory, **kw: Any) -> None:
+        t0 = self.cell.time_s()
+        res = self.cell.execute(traj, **kw)
+        if not res.completed:
+            raise GraspError(f"{phase} was aborted")
+        self.phases[phase] = self.phases.get(phase, 0.0) + self.cell.time_s() - t0
+
+    def pick(self) -> None:
+        """Approach from above, close the gripper, lift."""
+        cell, planner, name = self.cell, self.planner, self.asset.name
+        self.report(0.02, "planning the pick")
+        traj, _ = planner.to_pose(cell.joint_positions(), self.X_WG_pre)
+        self._run("approach", traj)
+        allowed = planner.finger_pairs(name)
+        self._run("approach", planner.line(cell.joint_positions(), self.X_WG_grasp, allowed=allowed))
+        self.report(0.10, "grasping")
+        state = cell.gripper_close(self.cfg.grasp_force_n)
+        if not state.holding:
+            raise GraspError(f"gripper closed to {state.width_m * 1e3:.1f} mm without holding {name}")
+        q_grasp = cell.joint_positions()
+        # known by construction: the script placed the object (a real cell estimates it from its cloud)
+        self.X_GO = invert(planner.fk(q_grasp)) @ self.X_WO_placed
+        self.held = HeldObject(name, self.X_GO)
+        planner.sync(cell.data.qpos)
+        self._run("lift", planner.line(q_grasp, self.X_WG_pre, held=self.held, allowed=[(name, "stage")]))
+
+    def to_display(self) -> JointTrajectory:
+        """Carry the object to the display pose; returns the planned wrist sweep from there."""
+        assert self.X_GO is not None, "pick() first"
+        cell, planner = self.cell, self.planner
+        self.report(0.15, "moving to the display pose")
+        display_point = np.asarray(cell.config.scene.display_point_W, dtype=np.float64)
+        centre_O = (np.asarray(self.asset.mesh.bounds[0]) + np.asarray(self.asset.mesh.bounds[1])) / 2
+        p_G_centre = transform_points(self.X_GO, centre_O[None])[0]
+        R_display = self.X_WG_grasp[:3, :3]
+        X_WG_display = make_pose(R_display, display_point - R_display @ p_G_centre)
+        q_display = planner.ik(X_WG_display, cell.joint_positions(), self.held, free_axis="x")
+        q_display = planner.centred_wrist(q_display)
+        self._run("to_display", planner.to_q(cell.joint_positions(), q_display, self.held))
+        return planner.sweep(cell.joint_positions(), self.held)
+
+    def sweep_without_capture(self, sweep: JointTrajectory) -> float:
+        """Run the wrist sweep with no camera (physics only); returns its wall time (s)."""
+        t = time.perf_counter()
+        self._run("dry_sweep", sweep)
+        return time.perf_counter() - t
+
+    def display(
+        self, sweep: JointTrajectory, out: Path, overwrite: bool = False
+    ) -> tuple[ScanDatasetWriter, float, float]:
+        """The captured wrist turn into a ScanDatasetWriter at ``out``; returns (writer, wall s, follow error m)."""
+        assert self.X_GO is not None, "pick() first"
+        cfg, cell, asset = self.cfg, self.cell, self.asset
+        cam = cell.cameras()[cfg.camera]
+        meta = ScanMeta(
+            object_name=asset.name,
+            camera_name=cfg.camera,
+            K=cam.K.tolist(),
+            X_WC=cam.X_WC.tolist(),
+            width=cam.width,
+            height=cam.height,
+            capture_hz=cfg.capture_hz,
+            simulated=True,
+            grasps=[
+                {
+                    "index": 0,
+                    "X_WG": self.X_WG_grasp.tolist(),
+                    "X_GO_estimate": self.X_GO.tolist(),
+                    "kind": "top",
+                }
+            ],
+            extra={
+                "source": "scripted_capture",
+                "object_mass_kg": asset.mass_kg,
+                "object_metadata": {
+                    k: v for k, v in asset.metadata.items() if isinstance(v, str | int | float | bool)
+                },
+                "depth_noise": cfg.depth_noise,
+                "config": {k: v for k, v in asdict(cfg).items() if k != "cell"},
+            },
+        )
+        writer = ScanDatasetWriter(out, meta, overwrite=overwrite)
+        verts = np.asarray(asset.mesh.vertices)
+        sample = verts[np.linspace(0, len(verts) - 1, num=min(len(verts), 400)).astype(int)]
+        ref_G: list[NDArray[np.float64]] = []
+        follow = [0.0]
+        n_total = max(int(sweep.duration_s * cfg.capture_hz), 1)
+
+        def on_frame(frame: RGBDFrame, q_now: NDArray[np.float64]) -> None:
+            X_WG = cell.flange_pose(q_now)
+            X_WO = object_pose(cell, asset.name)
+            obj_mask, grip_mask = true_masks(cell, cfg.camera, asset.name)
+            rec = FrameRecord(
+                index=0,
+                time_s=frame.time_s,
+                q=q_now.tolist(),
+                X_WG=X_WG.tolist(),
+                gripper_width_m=cell.gripper_state().width_m,
+                grasp_index=0,
+                phase="display",
+            )
+            writer.add_frame(
+                frame.rgb,
+                frame.depth_m,
+                rec,
+                gt_X_WO=X_WO,
+                gt_object_mask=obj_mask,
+                gt_gripper_mask=grip_mask,
+            )
+            p_G = transform_points(invert(X_WG) @ X_WO, sample)
+            if not ref_G:
+                ref_G.append(p_G)
+            follow[0] = max(follow[0], float(np.max(np.linalg.norm(p_G - ref_G[0], axis=1))))
+            self.report(0.2 + 0.6 * writer.n_frames / n_total, f"display frame {writer.n_frames}/{n_total}")
+
+        self.report(0.2, "display turn")
+        t = time.perf_counter()
+        try:
+            self._run(
+                "display", sweep, capture_camera=cfg.camera, capture_hz=cfg.capture_hz, on_frame=on_frame
+            )
+        except BaseException:
+            writer.abort()
+            raise
+        if cell.gripper_state().width_m < cell.config.holding_min_width_m:
+            writer.abort()
+            raise GraspError(f"{asset.name} fell out of the gripper during the display")
+        return writer, time.perf_counter() - t, follow[0]
+
+    def place(self) -> None:
+        """Put the object back where it was picked and retreat."""
+        cell, planner, name = self.cell, self.planner, self.asset.name
+        self.report(0.82, "placing back")
+        planner.sync(cell.data.qpos)
+        q_lift = planner.ik(self.X_WG_pre, cell.joint_positions(), self.held)
+        self._run("place", planner.to_q(cell.joint_positions(), q_lift, self.held))
+        self._run(
+            "place",
+            planner.line(cell.joint_positions(), self.X_WG_grasp, held=self.held, allowed=[(name, "stage")]),
+        )
+        cell.gripper_open()
+        planner.sync(cell.data.qpos)
+        self._run(
+            "retreat", planner.line(cell.joint_positions(), self.X_WG_pre, allowed=planner.finger_pairs(name))
+        )
+
+
+def run_scripted_capture(
+    cfg: ScriptedCaptureConfig,
+    out_dir: Path | str,
+    progress: Progress | None = None,
+    overwrite: bool = False,
+) -> CaptureResult:
+    """Run the scripted scan and write a ScanDataset at ``out_dir`` (plus ``contact_sheet.png`` inside)."""
+    wall0 = time.perf_counter()
+    out = Path(out_dir)
+    cap = ScriptedCapture(cfg, progress)
+    try:
+        cap.pick()
+        sweep = cap.to_display()
+        writer, display_wall, follow = cap.display(sweep, out, overwrite=overwrite)
+        try:
+            cap.place()
+            writer.meta.timings = {**cap.phases, "total_sim_s": cap.cell.time_s() - cap.t_start}
+            root = writer.close()
+        except BaseException:
+            writer.abort()
+            raise
+        cap.report(0.95, "contact sheet")
+        sheet = contact_sheet(ScanDataset(root), root / "contact_sheet.png", n=cfg.contact_sheet_frames)
+        cap.report(1.0, "done")
+        return CaptureResult(
+            dataset_dir=root,
+            contact_sheet=sheet,
+            n_frames=writer.n_frames,
+            sim_s=cap.cell.time_s() - cap.t_start,
+            wall_s=time.perf_counter() - wall0,
+            display_sim_s=cap.phases["display"],
+            display_wall_s=display_wall,
+            follow_error_mm=follow * 1e3,
+            phase_sim_s=cap.phases,
+        )
+    finally:
+        cap.close()
