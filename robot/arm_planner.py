@@ -97,14 +97,19 @@ class ArmPlanner:
         held: HeldObject | None = None,
         free_axis: str | None = None,
         allowed: Iterable[Pair] = (),
+        restarts: int | None = None,
     ) -> NDArray[np.float64]:
-        """Collision-free joint positions for ``X_WG`` (``free_axis``: a G axis left free)."""
+        """Collision-free joint positions for ``X_WG`` (``free_axis``: a G axis left free).
+
+        ``restarts`` overrides the IK's random restarts (fewer for quick feasibility checks).
+        """
         allowed_t = tuple(allowed)
         return self.kinematics.ik(
             X_WG,
             q_seed,
             collision_free=lambda q: self.checker.is_free(q, held, allowed_t),
             orientation_free_axis=free_axis,
+            restarts=restarts,
         )
 
     def to_q(self, q_start: ArrayLike, q_goal: ArrayLike, held: HeldObject | None = None) -> JointTrajectory:

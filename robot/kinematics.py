@@ -115,7 +115,9 @@ class Kinematics:
         """(n,) lower joint limits (rad)."""
         self.upper: NDArray[np.float64] = rng[:, 1].copy()
         """(n,) upper joint limits (rad)."""
-        self._ref = np.array(model.qpos0 if reference_qpos is None else reference_qpos, dtype=np.float64)
+        self._ref = self._clip_limited(
+            np.array(model.qpos0 if reference_qpos is None else reference_qpos, dtype=np.float64)
+        )
         self._conf = mink.Configuration(model, self._ref.copy())
         self._rng = np.random.default_rng(self.config.rng_seed)
         c = self.config
@@ -143,7 +145,21 @@ class Kinematics:
         q = np.asarray(qpos, dtype=np.float64)
         if q.shape != (self.model.nq,):
             raise InvalidInputError(f"reference qpos must have shape ({self.model.nq},), got {q.shape}")
-        self._ref = q.copy()
+        self._ref = self._clip_limited(q)
+
+    def _clip_limited(self, qpos: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Clip the limited hinge/slide DOFs into their ranges.
+
+        A measured state can sit a hair outside a limit (a finger stopped at its end stop);
+        mink's limit constraint would then be infeasible for DOFs the IK must hold still.
+        """
+        q = qpos.copy()
+        m = self.model
+        for j in np.flatnonzero(m.jnt_limited):
+            if int(m.jnt_type[j]) in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
+                a = int(m.jnt_qposadr[j])
+                q[a] = np.clip(q[a], m.jnt_range[j, 0], m.jnt_range[j, 1])
+        return q
 
     def full_qpos(self, q: ArrayLike) -> NDArray[np.float64]:
         """(nq,) model qpos: the reference with the arm joints set to ``q`` (rad)."""

@@ -151,6 +151,12 @@ class SimCell(Cell):
         """Names of the spawned objects."""
         return list(self._objects)
 
+    def object_asset(self, name: str) -> ObjectAsset:
+        """The asset an object was spawned from."""
+        if name not in self._objects:
+            raise UnknownNameError(f"no object named {name!r} in the cell")
+        return self._objects[name]
+
     # ----------------------------------------------------------------- stepping
     def _hold_arm(self, q: NDArray[np.float64]) -> None:
         self.data.ctrl[self._pos_act] = q

@@ -1,0 +1,337 @@
+"""The per-object scan procedure and the bin-to-bin loop (thesis 4.2-4.5, Method 2).
+
+For each object until the input bin is empty::
+
+    bin pick -> stage -> observe -> pair grasps -> grasp 1 -> display -> place
+             -> observe, shift -> grasp 2 -> display -> place flipped -> pick -> output bin
+
+Grasps come from the cameras' clouds (:mod:`robot.perception`, :mod:`robot.grasping`);
+every grasp is checked for kinematic feasibility (collision-free IK for the pre-grasp,
+the grasp and the display pose) before it is chosen. A failed grasp (the gripper
+closes on nothing, the object falls) is detected from the gripper's measured width
+and retried with the next-best feasible grasp; an object that cannot be handled is
+marked failed with a reason and the loop goes on with the next one.
+
+The procedure emits :mod:`robot.events` and writes one ScanDataset per object with
+the frames of all displays (``grasp_index`` 0, 1, ...). Units: m, rad, s; poses
+``X_WG`` of the gripper frame G in the world W. The object frame O of a scan is the
+world-aligned frame at the centroid of the object's first stage cloud; later object
+poses come from registering clouds (``X_WO_k = X_motion @ X_WO_k-1``).
+
+Sub-steps (motions, display, placing) are in :mod:`robot.procedure_steps`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from recon.dataset import ScanDatasetWriter, ScanMeta
+from robot.arm_planner import ArmPlanner
+from robot.cell import Cell
+from robot.errors import GraspError, PlanningError, ScancellError
+from robot.events import CloudObserved, EventSink, Failure, GraspsChosen, ObjectFinished
+from robot.grasping import GraspConfig, NoGraspError, select_bin_pick_grasp, select_grasp_pair
+from robot.perception import CloudConfig, WorkspaceLayout, observe_bin, observe_stage
+from robot.pointcloud import PointCloud
+from robot.procedure_steps import GroundTruthHook, Steps
+from robot.world_model import WorldModel
+
+
+@dataclass
+class ProcedureConfig:
+    """Settings of the scan loop."""
+
+    grasp: GraspConfig = field(default_factory=GraspConfig)
+    """Candidate sampling, costs, filters and the display-grasp method (``pair`` or ``sequential``)."""
+    cloud: CloudConfig = field(default_factory=CloudConfig)
+    """How planning clouds are made."""
+    stage_cameras: tuple[str, ...] = ("scan", "stage_left", "stage_right")
+    """Cameras that observe the object on the stage."""
+    bin_camera: str = "bin"
+    """Camera over the input bin."""
+    display_camera: str = "scan"
+    """Camera that records the displays."""
+    capture_hz: float = 30.0
+    """Capture rate during a display (Hz of cell time)."""
+    grasp_force_n: float = 40.0
+    """Grip force (N)."""
+    approach_m: float = 0.10
+    """Distance of the pre-grasp behind a grasp, along -x of G."""
+    lift_m: float = 0.12
+    """Height of the lift after a grasp."""
+    place_drop_m: float = 0.006
+    """Gap left under an object when it is put down (m)."""
+    max_grasp_attempts: int = 3
+    """Tries per grasp (the next-best feasible grasp after a failure)."""
+    max_bin_attempts: int = 3
+    """Tries to pick one object from the bin."""
+    moved_translation_m: float = 0.01
+    """Re-registration: the second grasp follows the object when it moved more than this ..."""
+    moved_rotation_rad: float = float(np.deg2rad(10.0))
+    """... or turned more than this."""
+    place_flipped: bool = True
+    """Place after the second display turned 180° about the vertical (Alg. 3)."""
+    write_frames_to_events: bool = False
+    """Attach images to FrameCaptured events (the console's live view)."""
+
+
+@dataclass
+class ObjectReport:
+    """The outcome of one object."""
+
+    name: str
+    outcome: str
+    """``scanned`` or ``failed``."""
+    grasps_used: int
+    retries: int
+    sim_s: float
+    dataset_dir: Path | None
+    reason: str = ""
+    breakdown_s: dict[str, float] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class ScanProcedure:
+    """Runs the loop on a cell. ``world`` feeds the planner's collision model; ``ground_truth``
+    (simulator only) adds true poses and masks under each dataset's ``ground_truth/``."""
+
+    def __init__(
+        self,
+        cell: Cell,
+        planner: ArmPlanner,
+        world: WorldModel,
+        layout: WorkspaceLayout,
+        out_dir: Path | str,
+        config: ProcedureConfig | None = None,
+        sink: EventSink | None = None,
+        ground_truth: GroundTruthHook | None = None,
+    ) -> None:
+        self.cell = cell
+        self.config = config or ProcedureConfig()
+        self.layout = layout
+        self.out_dir = Path(out_dir)
+        self.sink: EventSink = sink or (lambda e: None)
+        self.steps = Steps(cell, planner, world, layout, self.config, self.sink, ground_truth)
+        self.home_q = cell.joint_positions()
+        self.reports: list[ObjectReport] = []
+        self._skipped_xy: list[NDArray[np.float64]] = []
+
+    # ------------------------------------------------------------------------- the loop
+    def run(self, max_objects: int | None = None) -> list[ObjectReport]:
+        """Scan objects from the input bin until it is empty (or ``max_objects`` were handled)."""
+        cfg = self.config
+        while max_objects is None or len(self.reports) < max_objects:
+            clusters, bin_cloud = observe_bin(self.cell, self.layout, cfg.bin_camera, cfg.cloud)
+            clusters = [c for c in clusters if not self._was_skipped(c)]
+            self.sink(CloudObserved("", self.cell.time_s(), "bin", bin_cloud.points, bin_cloud.colors))
+            if not clusters:
+                break
+            target = max(clusters, key=lambda c: float(c.points[:, 2].max()))  # the top of the pile first
+            name = f"object_{len(self.reports):03d}"
+            report = self.scan_one(name, target, bin_cloud)
+            self.reports.append(report)
+            if report.outcome == "failed" and report.extra.get("left_in_bin"):
+                self._skipped_xy.append(target.points[:, :2].mean(axis=0))
+        return self.reports
+
+    def _was_skipped(self, cluster: PointCloud) -> bool:
+        c = cluster.points[:, :2].mean(axis=0)
+        return any(float(np.linalg.norm(c - s)) < 0.03 for s in self._skipped_xy)
+
+    # ------------------------------------------------------------------------- one object
+    def scan_one(self, name: str, cluster: PointCloud, bin_cloud: PointCloud) -> ObjectReport:
+        """Bin pick, two displays, output bin. Never raises for a bad object: returns a failed report."""
+        st = self.steps
+        st.begin_object(name)
+        t0 = self.cell.time_s()
+        writer: ScanDatasetWriter | None = None
+        try:
+            self._bin_to_stage(name, cluster, bin_cloud)
+            cloud0 = self._observe(name)
+            X_WO = st.object_frame(cloud0)
+            pair = self._pair(name, cloud0, X_WO)
+            writer = self._open_dataset(name)
+            X_WG_first, X_WG_second = pair
+            _, X_WO = st.display_grasp(name, 0, X_WG_first, X_WO, cloud0, writer, flipped=False)
+            cloud1 = self._observe(name)
+            X_motion, X_WG_second, _ = st.reregister(name, cloud0, cloud1, X_WG_second)
+            X_WO = X_motion @ X_WO
+            _, X_WO = st.display_grasp(
+                name, 1, X_WG_second, X_WO, cloud1, writer, flipped=self.config.place_flipped
+            )
+            writer.meta.timings = dict(st.breakdown)
+            dataset = writer.close()
+            self._to_output_bin(name)
+            report = ObjectReport(
+                name,
+                "scanned",
+                st.grasps_used,
+                st.retries,
+                self.cell.time_s() - t0,
+                dataset,
+                breakdown_s=dict(st.breakdown),
+                extra=dict(st.extra),
+            )
+        except (ScancellError, ValueError) as exc:
+            if writer is not None:
+                writer.abort()
+            left_in_bin = st.phase in ("bin_pick",)
+            self.sink(Failure(name, self.cell.time_s(), f"{type(exc).__name__}: {exc}", "skip"))
+            recovered = left_in_bin or self._clear_stage(name)
+            report = ObjectReport(
+                name,
+                "failed",
+                st.grasps_used,
+                st.retries,
+                self.cell.time_s() - t0,
+                None,
+                reason=str(exc),
+                breakdown_s=dict(st.breakdown),
+                extra={**st.extra, "left_in_bin": left_in_bin, "stage_cleared": recovered},
+            )
+        self.sink(
+            ObjectFinished(
+                name,
+                self.cell.time_s(),
+                report.outcome,
+                report.grasps_used,
+                report.retries,
+                report.sim_s,
+                str(report.dataset_dir) if report.dataset_dir else None,
+                report.reason,
+                report.breakdown_s,
+                report.extra,
+            )
+        )
+        st.go_home()
+        return report
+
+    def _observe(self, name: str) -> PointCloud:
+        st = self.steps
+        st.set_phase(name, "observe")
+        st.go_home()
+        cloud = observe_stage(self.cell, self.layout, self.config.stage_cameras, self.config.cloud)
+        self.sink(CloudObserved(name, self.cell.time_s(), "stage", cloud.points, cloud.colors))
+        if len(cloud) < 50:
+            raise GraspError(f"only {len(cloud)} points of the object were seen on the stage")
+        return cloud
+
+    def _bin_to_stage(self, name: str, cluster: PointCloud, bin_cloud: PointCloud) -> None:
+        st, cfg = self.steps, self.config
+        st.set_phase(name, "bin_pick")
+        ext = np.ptp(cluster.points[:, :2], axis=0)
+        if float(ext.min()) > st.geometry.max_opening_m - 0.005:
+            raise GraspError(
+                f"object is {ext.min() * 1e3:.0f} mm across its narrowest side; the gripper opens "
+                f"{st.geometry.max_opening_m * 1e3:.0f} mm"
+            )
+        others = (
+            bin_cloud.points[
+                np.linalg.norm(bin_cloud.points[:, None, :2] - cluster.points[None, ::20, :2], axis=2).min(
+                    axis=1
+                )
+                > 0.02
+            ]
+            if len(bin_cloud)
+            else None
+        )
+        bad: list[NDArray[np.float64]] = []
+        for attempt in range(cfg.max_bin_attempts):
+            sel = select_bin_pick_grasp(
+                cluster, cfg.grasp, st.geometry, obstacles=others, feasible=st.feasible_pick(exclude=bad)
+            )
+            self.sink(GraspsChosen(name, self.cell.time_s(), "bin_pick", [sel.grasp.X_WG], [sel.grasp.cost]))
+            # the bin's walls hide the lower part of a cluster: objects are taken to rest on the floor
+            bottom_z = self.layout.bin_floor_z_m
+            if st.pick(name, sel.grasp.X_WG, "bin_pick", lift_m=st.bin_lift_m()):
+                st.place_on_stage(name, sel.grasp.X_WG, bottom_z)
+                return
+            bad.append(sel.grasp.X_WG)
+            st.retries += 1
+            self.sink(
+                Failure(
+                    name,
+                    self.cell.time_s(),
+                    "bin pick failed",
+                    "retry" if attempt + 1 < cfg.max_bin_attempts else "skip",
+                )
+            )
+            clusters, bin_cloud = observe_bin(self.cell, self.layout, cfg.bin_camera, cfg.cloud)
+            near = [
+                c
+                for c in clusters
+                if np.linalg.norm(c.points.mean(0)[:2] - cluster.points.mean(0)[:2]) < 0.06
+            ]
+            if not near:
+                raise GraspError("the object was lost during the bin pick")
+            cluster = near[0]
+        raise GraspError(f"bin pick failed {cfg.max_bin_attempts} times")
+
+    def _pair(
+        self, name: str, cloud: PointCloud, X_WO: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        st, cfg = self.steps, self.config
+        st.set_phase(name, "plan_pair")
+        t = time.perf_counter()
+        try:
+            pair = select_grasp_pair(cloud, cfg.grasp, st.geometry, feasible=st.feasible_display(X_WO))
+        except NoGraspError as exc:
+            raise NoGraspError(f"no feasible display grasp pair: {exc}") from exc
+        st.extra["pair_plan_ms"] = (time.perf_counter() - t) * 1e3
+        st.extra["pair_abs_dot"] = float(abs(pair.first.X_WG[:3, 0] @ pair.second.X_WG[:3, 0]))
+        st.last_scored = pair.scored
+        if pair.scored is not None:
+            st.emit_candidates(name, "display_pair", pair.scored)
+        self.sink(
+            GraspsChosen(
+                name,
+                self.cell.time_s(),
+                "display_pair",
+                [pair.first.X_WG, pair.second.X_WG],
+                [pair.first.cost, pair.second.cost],
+                pair.terms,
+            )
+        )
+        return pair.first.X_WG, pair.second.X_WG
+
+    def _open_dataset(self, name: str) -> ScanDatasetWriter:
+        cam = self.cell.cameras()[self.config.display_camera]
+        meta = ScanMeta(
+            object_name=name,
+            camera_name=cam.name,
+            K=cam.K.tolist(),
+            X_WC=cam.X_WC.tolist(),
+            width=cam.width,
+            height=cam.height,
+            capture_hz=self.config.capture_hz,
+            simulated=self.steps.ground_truth is not None,
+            extra={"source": "scan_procedure"},
+        )
+        self.steps.meta = meta
+        return ScanDatasetWriter(self.out_dir / name, meta, overwrite=True)
+
+    def _to_output_bin(self, name: str) -> None:
+        st = self.steps
+        cloud = self._observe(name)
+        st.to_output_bin(name, cloud)
+
+    def _clear_stage(self, name: str) -> bool:
+        """After a failure, try to move whatever is on the stage to the output bin."""
+        st = self.steps
+        try:
+            st.release_if_holding()
+            st.go_home()
+            cloud = observe_stage(self.cell, self.layout, self.config.stage_cameras, self.config.cloud)
+            if len(cloud) < 50:
+                return True
+            st.to_output_bin(name, cloud)
+            return True
+        except (ScancellError, ValueError, PlanningError) as exc:
+            self.sink(Failure(name, self.cell.time_s(), f"could not clear the stage: {exc}", "skip"))
+            return False

@@ -1,0 +1,447 @@
+"""The motions a scan is made of: pick, place on the stage, display, place (flipped), output bin.
+
+Used by :class:`robot.procedure.ScanProcedure`; each step emits events and adds its cell
+time to a per-phase breakdown. Units: m, rad, s; poses ``X_WG`` in the world W.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from recon.dataset import FrameRecord, ScanDatasetWriter, ScanMeta
+from robot.arm_planner import ArmPlanner
+from robot.cell import Cell, JointTrajectory, RGBDFrame
+from robot.collision import HeldObject, Pair
+from robot.display import place_flipped_pose
+from robot.errors import GraspError, PlanningError, UnreachableError
+from robot.events import CandidatesScored, EventSink, FrameCaptured, GraspOutcome, GraspsChosen, PhaseChanged
+from robot.grasping import ScoredGrasps, select_stable_grasp
+from robot.gripper import WSG50
+from robot.perception import WorkspaceLayout
+from robot.pointcloud import PointCloud
+from robot.registration import register, shift_grasp_if_moved
+from robot.transforms import invert, make_pose
+from robot.world_model import WorldModel
+
+if TYPE_CHECKING:
+    from robot.procedure import ProcedureConfig
+
+GroundTruthHook = Callable[
+    [str, HeldObject | None], tuple[NDArray[np.float64], NDArray[np.uint8], NDArray[np.uint8]] | None
+]
+"""Simulator only: (camera, held object) -> (true X_WO, object mask, gripper mask) of the held object."""
+
+SUPPORTS = ("stage", "input_bin", "output_bin", "table")
+"""Bodies an object rests on; a held object may touch them while it is lifted or put down."""
+
+
+def _lifted(X: NDArray[np.float64], dz: float) -> NDArray[np.float64]:
+    out = X.copy()
+    out[2, 3] += dz
+    return out
+
+
+def _backed_off(X: NDArray[np.float64], d: float) -> NDArray[np.float64]:
+    return X @ make_pose(p=[-d, 0.0, 0.0])
+
+
+class Steps:
+    """State and motions of one object's scan."""
+
+    def __init__(
+        self,
+        cell: Cell,
+        planner: ArmPlanner,
+        world: WorldModel,
+        layout: WorkspaceLayout,
+        config: ProcedureConfig,
+        sink: EventSink,
+        ground_truth: GroundTruthHook | None,
+    ) -> None:
+        self.cell, self.planner, self.world, self.layout, self.config = cell, planner, world, layout, config
+        self.sink, self.ground_truth = sink, ground_truth
+        self.geometry = WSG50
+        self.home_q = cell.joint_positions()
+        self.meta: ScanMeta | None = None
+        self.last_scored: ScoredGrasps | None = None
+        self.held: HeldObject | None = None
+        self.begin_object("")
+
+    # ------------------------------------------------------------------ bookkeeping
+    def begin_object(self, name: str) -> None:
+        """Reset the counters for a new object."""
+        self.name = name
+        self.grasps_used = 0
+        self.retries = 0
+        self.breakdown: dict[str, float] = {}
+        self.extra: dict[str, Any] = {}
+        self.phase = ""
+        self._phase_t0 = self.cell.time_s()
+        self.held = None
+
+    def set_phase(self, name: str, phase: str, grasp_index: int = -1) -> None:
+        """Enter ``phase``; the time since the last phase change is added to the previous one."""
+        now = self.cell.time_s()
+        if self.phase:
+            self.breakdown[self.phase] = self.breakdown.get(self.phase, 0.0) + now - self._phase_t0
+        self.phase, self._phase_t0 = phase, now
+        self.sink(PhaseChanged(name, now, phase, grasp_index))
+
+    def _run(self, traj: JointTrajectory, **kw: Any) -> None:
+        res = self.cell.execute(traj, **kw)
+        if not res.completed:
+            raise GraspError("motion aborted (emergency stop)")
+
+    def _sync(self) -> None:
+        self.planner.sync(self.world.qpos())
+
+    def emit_candidates(self, name: str, purpose: str, scored: ScoredGrasps) -> None:
+        """Publish scored candidates (the console colours gripper outlines by cost)."""
+        c = scored.candidates
+        self.sink(CandidatesScored(name, self.cell.time_s(), purpose, c.X_WG, scored.cost, scored.valid))
+
+    def _object_pairs(self) -> list[Pair]:
+        fingers = (*self.planner.config.finger_bodies, "gripper_palm")
+        return [(o, f) for o in self.world.object_bodies() for f in fingers]
+
+    def _support_pairs(self, held: HeldObject | None) -> list[Pair]:
+        if held is None:
+            return []
+        others = [o for o in self.world.object_bodies() if o != held.body]
+        return [(held.body, s) for s in (*SUPPORTS, *others)]
+
+    # ------------------------------------------------------------------ motions
+    def go_home(self) -> None:
+        """Plan back to the home configuration (carrying nothing)."""
+        q = self.cell.joint_positions()
+        if float(np.max(np.abs(q - self.home_q))) < 1e-3:
+            return
+        self._sync()
+        self._run(self.planner.to_q(q, self.home_q, None))
+
+    def release_if_holding(self) -> None:
+        """Open the gripper and back off if it holds something."""
+        if self.cell.gripper_state().holding:
+            self.cell.gripper_open()
+            self._sync()
+            X = self.planner.fk(self.cell.joint_positions())
+            with contextlib.suppress(PlanningError):
+                self._run(
+                    self.planner.line(
+                        self.cell.joint_positions(), _backed_off(X, 0.08), allowed=self._object_pairs()
+                    )
+                )
+        self.held = None
+
+    def _ik_ok(
+        self,
+        X: NDArray[np.float64],
+        seed: NDArray[np.float64],
+        held: HeldObject | None = None,
+        allowed: Sequence[Pair] = (),
+        free_axis: str | None = None,
+        restarts: int = 4,
+    ) -> NDArray[np.float64] | None:
+        try:
+            return self.planner.ik(X, seed, held, free_axis, allowed, restarts=restarts)
+        except UnreachableError:
+            return None
+
+    def feasible_pick(
+        self, exclude: Sequence[NDArray[np.float64]] = ()
+    ) -> Callable[[NDArray[np.float64]], bool]:
+        """Feasibility of a grasp: collision-free IK for the pre-grasp and the grasp."""
+        cfg = self.config
+        self._sync()
+        allowed = self._object_pairs()
+
+        def ok(X_WG: NDArray[np.float64]) -> bool:
+            if any(np.allclose(X_WG, b, atol=1e-6) for b in exclude):
+                return False
+            q = self._ik_ok(_backed_off(X_WG, cfg.approach_m), self.home_q)
+            # the approach line too (coarsely): fingers must not graze a wall on the way in
+            for frac in (0.6, 0.3, 0.0):
+                if q is None:
+                    return False
+                q = self._ik_ok(_backed_off(X_WG, frac * cfg.approach_m), q, allowed=allowed, restarts=0)
+            return q is not None
+
+        return ok
+
+    def feasible_display(self, X_WO: NDArray[np.float64]) -> Callable[[NDArray[np.float64]], bool]:
+        """Feasibility of a display grasp: pre-grasp, grasp and display pose."""
+        pick_ok = self.feasible_pick()
+
+        def ok(X_WG: NDArray[np.float64]) -> bool:
+            if not pick_ok(X_WG):
+                return False
+            held = self.world.held(X_WG, self.geometry)
+            X_disp = self.display_pose(X_WG, X_WO)
+            return self._ik_ok(X_disp, self.home_q, held, free_axis="x") is not None
+
+        return ok
+
+    def bin_lift_m(self) -> float:
+        """Lift out of the bin: the object's bottom clears the wall tops by 3 cm."""
+        return max(self.config.lift_m, float(self.layout.bin_inner_size_m[2]) + 0.03)
+
+    def pick(self, name: str, X_WG: NDArray[np.float64], purpose: str, lift_m: float | None = None) -> bool:
+        """Approach, close, lift (``lift_m``, default the config's). False (gripper opened, backed
+        off) when nothing was held."""
+        cfg = self.config
+        self._sync()
+        self.set_phase(name, f"grasp:{purpose}")
+        q = self.cell.joint_positions()
+        traj, _q_pre = self.planner.to_pose(q, _backed_off(X_WG, cfg.approach_m))
+        self._run(traj)
+        allowed = self._object_pairs()
+        self._run(self.planner.line(self.cell.joint_positions(), X_WG, allowed=allowed))
+        state = self.cell.gripper_close(cfg.grasp_force_n)
+        self.grasps_used += 1
+        if not state.holding:
+            self.sink(
+                GraspOutcome(
+                    name, self.cell.time_s(), purpose, False, "gripper closed on nothing", state.width_m
+                )
+            )
+            self.cell.gripper_open()
+            self._sync()
+            self._run(
+                self.planner.line(
+                    self.cell.joint_positions(), _backed_off(X_WG, cfg.approach_m), allowed=allowed
+                )
+            )
+            return False
+        X_now = self.planner.fk(self.cell.joint_positions())
+        self.held = self.world.held(X_now, self.geometry)
+        self._sync()
+        lift = [*self._support_pairs(self.held), *allowed]
+        self._run(
+            self.planner.line(
+                self.cell.joint_positions(),
+                _lifted(X_now, cfg.lift_m if lift_m is None else lift_m),
+                held=self.held,
+                allowed=lift,
+            )
+        )
+        if not self.cell.gripper_state().holding:
+            self.sink(
+                GraspOutcome(name, self.cell.time_s(), purpose, False, "object slipped out during the lift")
+            )
+            self.held = None
+            self.cell.gripper_open()
+            return False
+        self.sink(
+            GraspOutcome(name, self.cell.time_s(), purpose, True, "", self.cell.gripper_state().width_m)
+        )
+        return True
+
+    def put_down(self, name: str, X_WG_place: NDArray[np.float64]) -> None:
+        """Carry the held object over ``X_WG_place``, lower it, release, back off."""
+        cfg = self.config
+        self._sync()
+        above = _lifted(X_WG_place, cfg.lift_m)
+        traj, _ = self.planner.to_pose(self.cell.joint_positions(), above, self.held)
+        self._run(traj)
+        allowed = [*self._support_pairs(self.held), *self._object_pairs()]
+        self._run(
+            self.planner.line(
+                self.cell.joint_positions(),
+                _lifted(X_WG_place, cfg.place_drop_m),
+                held=self.held,
+                allowed=allowed,
+            )
+        )
+        self.cell.gripper_open()
+        self.held = None
+        self._sync()
+        X = self.planner.fk(self.cell.joint_positions())
+        self._run(
+            self.planner.line(
+                self.cell.joint_positions(), _backed_off(X, cfg.approach_m), allowed=self._object_pairs()
+            )
+        )
+
+    def place_on_stage(self, name: str, X_WG_pick: NDArray[np.float64], bottom_z: float) -> None:
+        """Put the object picked with ``X_WG_pick`` on the stage centre, as it stood."""
+        self.set_phase(name, "to_stage")
+        drop = X_WG_pick[2, 3] - bottom_z  # G height above the object's bottom at the pick
+        place = X_WG_pick.copy()
+        place[:2, 3] += np.asarray(self.layout.stage_center_xy_m) - self._held_centre_xy(X_WG_pick)
+        place[2, 3] = self.layout.stage_top_z_m + drop
+        self.put_down(name, place)
+
+    def _held_centre_xy(self, X_WG: NDArray[np.float64]) -> NDArray[np.float64]:
+        return (X_WG @ np.append(self.geometry.grasp_center_G(), 1.0))[:2]
+
+    # ------------------------------------------------------------------ display
+    def object_frame(self, cloud: PointCloud) -> NDArray[np.float64]:
+        """``X_WO`` of the scan: world-aligned, at the cloud's centroid."""
+        return make_pose(np.eye(3), cloud.points.mean(axis=0))
+
+    def display_pose(self, X_WG: NDArray[np.float64], X_WO: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Gripper pose presenting the object held by ``X_WG`` at the display point.
+
+        The approach axis points down for top-ish grasps and across the camera's view
+        (±y) otherwise, so the wrist turn rotates the object about an axis perpendicular
+        to the optical axis; the turn about G's x is left to IK (``free_axis='x'``).
+        """
+        a = X_WG[:3, 0]
+        x = np.array([0.0, 0.0, -1.0]) if a[2] < -0.5 else np.array([0.0, 1.0 if a[1] >= 0 else -1.0, 0.0])
+        y = np.cross(np.array([0.0, 0.0, 1.0]) if abs(x[2]) < 0.5 else np.array([1.0, 0.0, 0.0]), x)
+        y /= np.linalg.norm(y)
+        R = np.stack([x, y, np.cross(x, y)], axis=1)
+        p_G_centre = (invert(X_WG) @ X_WO)[:3, 3]
+        point = np.asarray(self._display_point(), dtype=np.float64)
+        return make_pose(R, point - x * p_G_centre[0])
+
+    def _display_point(self) -> tuple[float, float, float]:
+        cam = self.cell.cameras()[self.config.display_camera]
+        return tuple(cam.X_WC[:3, 3] + 0.57 * cam.X_WC[:3, 2])  # type: ignore[return-value]
+
+    def display_grasp(
+        self,
+        name: str,
+        k: int,
+        X_WG: NDArray[np.float64],
+        X_WO: NDArray[np.float64],
+        cloud: PointCloud,
+        writer: ScanDatasetWriter,
+        flipped: bool,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Grasp ``k``: pick, display with capture, place (flipped). Retries with next-best grasps.
+
+        Returns the grasp used and the object's pose after the place.
+        """
+        cfg = self.config
+        tried: list[NDArray[np.float64]] = []
+        X = X_WG
+        for attempt in range(cfg.max_grasp_attempts):
+            if self.pick(name, X, f"display_{k}"):
+                X_GO = invert(X) @ X_WO
+                self._display(name, k, X, X_GO, writer)
+                X_place = place_flipped_pose(X, self.geometry) if flipped else X
+                self.set_phase(name, "place_flipped" if flipped else "place", k)
+                try:
+                    self.put_down(name, X_place)
+                except PlanningError:
+                    if not flipped:
+                        raise
+                    X_place = X
+                    self.put_down(name, X_place)
+                writer.meta.grasps.append(
+                    {
+                        "index": k,
+                        "X_WG": X.tolist(),
+                        "X_GO_estimate": X_GO.tolist(),
+                        "X_WG_place": X_place.tolist(),
+                        "attempts": attempt + 1,
+                    }
+                )
+                return X, X_place @ invert(X) @ X_WO
+            tried.append(X)
+            self.retries += 1
+            X = self._alternative(name, X, tried, X_WO)
+        raise GraspError(f"display grasp {k} failed {cfg.max_grasp_attempts} times")
+
+    def _alternative(
+        self,
+        name: str,
+        X_failed: NDArray[np.float64],
+        tried: list[NDArray[np.float64]],
+        X_WO: NDArray[np.float64],
+    ) -> NDArray[np.float64]:
+        """The next-best feasible candidate with a similar approach axis to the failed one."""
+        if self.last_scored is None:
+            raise GraspError("no alternative grasp candidates")
+        ok = self.feasible_display(X_WO)
+        X_all = self.last_scored.candidates.X_WG
+        for i in self.last_scored.order()[:200]:
+            Xi = X_all[i]
+            if abs(float(Xi[:3, 0] @ X_failed[:3, 0])) < 0.8 or any(
+                np.allclose(Xi, t, atol=1e-6) for t in tried
+            ):
+                continue
+            if ok(Xi):
+                self.sink(
+                    GraspsChosen(name, self.cell.time_s(), "retry", [Xi], [float(self.last_scored.cost[i])])
+                )
+                return Xi
+        raise GraspError("no feasible alternative grasp")
+
+    def _display(
+        self,
+        name: str,
+        k: int,
+        X_WG: NDArray[np.float64],
+        X_GO: NDArray[np.float64],
+        writer: ScanDatasetWriter,
+    ) -> None:
+        cfg = self.config
+        self.set_phase(name, "to_display", k)
+        X_disp = self.display_pose(X_WG, X_WG @ X_GO)
+        self._sync()
+        q_disp = self.planner.centred_wrist(
+            self.planner.ik(X_disp, self.cell.joint_positions(), self.held, free_axis="x")
+        )
+        self._run(self.planner.to_q(self.cell.joint_positions(), q_disp, self.held))
+        sweep = self.planner.sweep(self.cell.joint_positions(), self.held)
+        self.set_phase(name, "display", k)
+
+        def on_frame(frame: RGBDFrame, q: NDArray[np.float64]) -> None:
+            rec = FrameRecord(
+                0,
+                frame.time_s,
+                q.tolist(),
+                self.planner.fk(q).tolist(),
+                self.cell.gripper_state().width_m,
+                k,
+                "display",
+            )
+            gt = self.ground_truth(frame.camera, self.held) if self.ground_truth else None
+            if gt is not None:
+                writer.add_frame(
+                    frame.rgb, frame.depth_m, rec, gt_X_WO=gt[0], gt_object_mask=gt[1], gt_gripper_mask=gt[2]
+                )
+            else:
+                writer.add_frame(frame.rgb, frame.depth_m, rec)
+            imgs = (frame.rgb, frame.depth_m) if cfg.write_frames_to_events else (None, None)
+            self.sink(FrameCaptured(name, frame.time_s, writer.n_frames - 1, k, *imgs))
+
+        self._run(sweep, capture_camera=cfg.display_camera, capture_hz=cfg.capture_hz, on_frame=on_frame)
+        if not self.cell.gripper_state().holding:
+            raise GraspError(f"the object fell during display {k}")
+
+    # ------------------------------------------------------------------ re-registration, output
+    def reregister(
+        self, name: str, cloud0: PointCloud, cloud1: PointCloud, X_WG_next: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
+        """Register the first stage cloud to the new one (4.3.2): the object's motion, the next grasp
+        moved with it when the object moved beyond the thresholds, and whether it did."""
+        self.set_phase(name, "reregister")
+        res = register(cloud0, cloud1, X_prior=np.eye(4))
+        X_next, moved = shift_grasp_if_moved(
+            X_WG_next, res.X_motion, self.config.moved_translation_m, self.config.moved_rotation_rad
+        )
+        self.extra["reregister_fitness"] = float(res.fitness)
+        self.extra["reregister_method"] = res.method
+        self.extra["moved"] = bool(moved)
+        return res.X_motion, X_next, moved
+
+    def to_output_bin(self, name: str, cloud: PointCloud) -> None:
+        """Stable grasp (4.5.1) from the stage, carry to the output bin, release."""
+        self.set_phase(name, "to_output_bin")
+        sel = select_stable_grasp(cloud, self.config.grasp, self.geometry, feasible=self.feasible_pick())
+        self.sink(GraspsChosen(name, self.cell.time_s(), "stable", [sel.grasp.X_WG], [sel.grasp.cost]))
+        if not self.pick(name, sel.grasp.X_WG, "stable"):
+            raise GraspError("could not pick the object for the output bin")
+        X = sel.grasp.X_WG.copy()
+        centre = cloud.points.mean(axis=0)
+        X[:2, 3] += np.asarray(self.layout.output_bin_center_xy_m) - centre[:2]
+        X[2, 3] += self.layout.bin_floor_z_m + 0.04 - float(cloud.points[:, 2].min())
+        self.put_down(name, X)
