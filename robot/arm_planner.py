@@ -112,9 +112,18 @@ class ArmPlanner:
             restarts=restarts,
         )
 
+    def _clip(self, q: ArrayLike) -> NDArray[np.float64]:
+        """Clip joint positions into the limits (a measured state can sit a hair outside)."""
+        return np.clip(np.asarray(q, dtype=np.float64), self.kinematics.lower, self.kinematics.upper)
+
+    def _within_limits(self, traj: JointTrajectory) -> JointTrajectory:
+        """The trajectory with positions clipped into the joint limits (spline overshoot of ~1e-4 rad)."""
+        return JointTrajectory(traj.times_s, self._clip(traj.positions_rad))
+
     def to_q(self, q_start: ArrayLike, q_goal: ArrayLike, held: HeldObject | None = None) -> JointTrajectory:
         """Collision-free timed move between two configurations."""
-        return self.motion.timed(self.motion.plan(q_start, q_goal, held), held)
+        q0, q1 = self._clip(q_start), self._clip(q_goal)
+        return self._within_limits(self.motion.timed(self.motion.plan(q0, q1, held), held))
 
     def to_pose(
         self,
@@ -133,10 +142,19 @@ class ArmPlanner:
         X_WG_goal: ArrayLike,
         held: HeldObject | None = None,
         allowed: Iterable[Pair] = (),
+        check_collisions: bool = True,
     ) -> JointTrajectory:
-        """Slow straight-line move of G to ``X_WG_goal`` (approach, lift, retreat)."""
-        path = self.motion.plan_cartesian(q_start, X_WG_goal, held=held, allowed=allowed)
-        return time_parametrize(path, self._line_v, self._line_a, dt=self.config.motion.dt_s)
+        """Slow straight-line move of G to ``X_WG_goal`` (approach, lift, retreat).
+
+        ``check_collisions=False`` is for escapes: backing out the way the gripper came in
+        when the measured start already grazes something.
+        """
+        path = self.motion.plan_cartesian(
+            self._clip(q_start), X_WG_goal, held=held, allowed=allowed, check_collisions=check_collisions
+        )
+        return self._within_limits(
+            time_parametrize(path, self._line_v, self._line_a, dt=self.config.motion.dt_s)
+        )
 
     def sweep(
         self, q_display: ArrayLike, held: HeldObject | None = None, dt_s: float = 0.005

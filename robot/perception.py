@@ -131,3 +131,35 @@ def observe_bin(
         return [], cloud
     cloud = remove_statistical_outliers(cloud, cfg.normal_neighbours, cfg.outlier_std_ratio)
     return euclidean_clusters(cloud, cfg.cluster_tolerance_m, cfg.min_cluster_points), cloud
+
+
+def support_points(layout: WorkspaceLayout, where: str, spacing_m: float = 0.008) -> np.ndarray:
+    """Points (W, m) on the surfaces an object rests on, as grasp-planning obstacles.
+
+    ``where`` is ``stage`` (the stage top, a little wider than it) or ``input``/``output`` (the
+    bin's floor and walls). Candidates are backed off until the fingers clear these too.
+    """
+
+    def grid(x0: float, x1: float, y0: float, y1: float, z: float) -> np.ndarray:
+        xs = np.arange(x0, x1 + 1e-9, spacing_m)
+        ys = np.arange(y0, y1 + 1e-9, spacing_m)
+        X, Y = np.meshgrid(xs, ys, indexing="ij")
+        return np.stack([X.ravel(), Y.ravel(), np.full(X.size, z)], axis=1)
+
+    if where == "stage":
+        cx, cy = layout.stage_center_xy_m
+        sx, sy, top = layout.stage_size_m
+        m = 0.04
+        return grid(cx - sx / 2 - m, cx + sx / 2 + m, cy - sy / 2 - m, cy + sy / 2 + m, top)
+    cx, cy = layout.input_bin_center_xy_m if where == "input" else layout.output_bin_center_xy_m
+    ix, iy, wall = layout.bin_inner_size_m
+    floor = grid(cx - ix / 2, cx + ix / 2, cy - iy / 2, cy + iy / 2, layout.bin_floor_z_m)
+    zs = np.arange(layout.bin_floor_z_m, layout.bin_floor_z_m + wall + 1e-9, spacing_m)
+    walls = []
+    for x in (cx - ix / 2, cx + ix / 2):
+        Y, Z = np.meshgrid(np.arange(cy - iy / 2, cy + iy / 2 + 1e-9, spacing_m), zs, indexing="ij")
+        walls.append(np.stack([np.full(Y.size, x), Y.ravel(), Z.ravel()], axis=1))
+    for y in (cy - iy / 2, cy + iy / 2):
+        X, Z = np.meshgrid(np.arange(cx - ix / 2, cx + ix / 2 + 1e-9, spacing_m), zs, indexing="ij")
+        walls.append(np.stack([X.ravel(), np.full(X.size, y), Z.ravel()], axis=1))
+    return np.vstack([floor, *walls])

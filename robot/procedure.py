@@ -34,12 +34,25 @@ from numpy.typing import NDArray
 from recon.dataset import ScanDatasetWriter, ScanMeta
 from robot.arm_planner import ArmPlanner
 from robot.cell import Cell
+from robot.coverage_tracking import CoverageTracker, RegraspConfig
 from robot.errors import GraspError, PlanningError, ScancellError
 from robot.events import CloudObserved, EventSink, Failure, GraspsChosen, ObjectFinished
-from robot.grasping import GraspConfig, NoGraspError, select_bin_pick_grasp, select_grasp_pair
-from robot.perception import CloudConfig, WorkspaceLayout, observe_bin, observe_stage
+from robot.grasping import (
+    CandidateSet,
+    FeasibleFn,
+    GraspConfig,
+    NoGraspError,
+    ScoredGrasps,
+    generate_candidates,
+    select_bin_pick_grasp,
+    select_grasp_pair,
+)
+from robot.grasping.config import DisplayMethod
+from robot.grasping.selection import score_individual, select_sequential_grasp, verticality
+from robot.perception import CloudConfig, WorkspaceLayout, observe_bin, observe_stage, support_points
 from robot.pointcloud import PointCloud
 from robot.procedure_steps import GroundTruthHook, Steps
+from robot.transforms import invert
 from robot.world_model import WorldModel
 
 
@@ -77,8 +90,30 @@ class ProcedureConfig:
     """... or turned more than this."""
     place_flipped: bool = True
     """Place after the second display turned 180° about the vertical (Alg. 3)."""
+    max_feasibility_checks: int = 250
+    """Display-grasp candidates checked for feasibility, best first."""
+    feasible_pool: int = 80
+    """Feasible candidates collected before the pair is chosen among them."""
+    regrasp: RegraspConfig = field(default_factory=RegraspConfig)
+    """Uncertainty-based regrasps (Method 2.5) and the confidence map."""
     write_frames_to_events: bool = False
     """Attach images to FrameCaptured events (the console's live view)."""
+
+
+def approach_bucket(X_WG: NDArray[np.float64]) -> int:
+    """Which of six directions (+-x, +-y, +-z of W) a grasp's approach axis is closest to."""
+    a = X_WG[:3, 0]
+    k = int(np.argmax(np.abs(a)))
+    return 2 * k + int(a[k] < 0)
+
+
+def reaches_around(X_WG: NDArray[np.float64], base_xy: tuple[float, float] = (0.0, 0.0)) -> bool:
+    """True for a grasp approaching the object from its far side, toward the arm's base: the arm
+    would have to reach around the object (cheap rejection before IK)."""
+    a = X_WG[:2, 0]
+    to_base = np.asarray(base_xy) - X_WG[:2, 3]
+    n = float(np.linalg.norm(to_base))
+    return n > 1e-6 and float(a @ to_base) / n > 0.7
 
 
 @dataclass
@@ -151,19 +186,31 @@ class ScanProcedure:
         st.begin_object(name)
         t0 = self.cell.time_s()
         writer: ScanDatasetWriter | None = None
+        dataset: Path | None = None
         try:
             self._bin_to_stage(name, cluster, bin_cloud)
             cloud0 = self._observe(name)
             X_WO = st.object_frame(cloud0)
-            pair = self._pair(name, cloud0, X_WO)
+            cam = self.cell.cameras()[self.config.display_camera]
+            st.tracker = CoverageTracker(cloud0, X_WO, cam, self.config.regrasp, self.sink, name, st.geometry)
+            X_WG_first, X_WG_second = self._pair(name, cloud0, X_WO)
             writer = self._open_dataset(name)
-            X_WG_first, X_WG_second = pair
             _, X_WO = st.display_grasp(name, 0, X_WG_first, X_WO, cloud0, writer, flipped=False)
             cloud1 = self._observe(name)
             X_motion, X_WG_second, _ = st.reregister(name, cloud0, cloud1, X_WG_second)
             X_WO = X_motion @ X_WO
+            X_WO_before = X_WO
             _, X_WO = st.display_grasp(
                 name, 1, X_WG_second, X_WO, cloud1, writer, flipped=self.config.place_flipped
+            )
+            st.tracker.observed_after_pair = st.tracker.observed
+            self._regrasps(name, writer, cloud1, X_WO_before, X_WO)
+            writer.meta.extra["coverage"] = st.tracker.summary()
+            st.tracker.save(writer.stage)
+            st.extra.update(
+                observed_after_pair=st.tracker.observed_after_pair,
+                observed_final=st.tracker.observed,
+                display_grasps=len(writer.meta.grasps),
             )
             writer.meta.timings = dict(st.breakdown)
             dataset = writer.close()
@@ -179,18 +226,19 @@ class ScanProcedure:
                 extra=dict(st.extra),
             )
         except (ScancellError, ValueError) as exc:
-            if writer is not None:
+            if writer is not None and dataset is None:
                 writer.abort()
             left_in_bin = st.phase in ("bin_pick",)
             self.sink(Failure(name, self.cell.time_s(), f"{type(exc).__name__}: {exc}", "skip"))
             recovered = left_in_bin or self._clear_stage(name)
             report = ObjectReport(
                 name,
-                "failed",
+                # the displays were recorded: the scan counts even if the object missed the output bin
+                "scanned" if dataset is not None else "failed",
                 st.grasps_used,
                 st.retries,
                 self.cell.time_s() - t0,
-                None,
+                dataset,
                 reason=str(exc),
                 breakdown_s=dict(st.breakdown),
                 extra={**st.extra, "left_in_bin": left_in_bin, "stage_cleared": recovered},
@@ -209,7 +257,10 @@ class ScanProcedure:
                 report.extra,
             )
         )
-        st.go_home()
+        try:
+            st.go_home()
+        except (ScancellError, ValueError) as exc:
+            self.sink(Failure(name, self.cell.time_s(), f"could not return home: {exc}", "continue"))
         return report
 
     def _observe(self, name: str) -> PointCloud:
@@ -231,16 +282,14 @@ class ScanProcedure:
                 f"object is {ext.min() * 1e3:.0f} mm across its narrowest side; the gripper opens "
                 f"{st.geometry.max_opening_m * 1e3:.0f} mm"
             )
-        others = (
-            bin_cloud.points[
-                np.linalg.norm(bin_cloud.points[:, None, :2] - cluster.points[None, ::20, :2], axis=2).min(
-                    axis=1
-                )
-                > 0.02
-            ]
-            if len(bin_cloud)
-            else None
-        )
+        walls = support_points(self.layout, "input")
+        if len(bin_cloud):
+            near = np.linalg.norm(bin_cloud.points[:, None, :2] - cluster.points[None, ::20, :2], axis=2).min(
+                axis=1
+            )
+            others = np.vstack([bin_cloud.points[near > 0.02], walls])
+        else:
+            others = walls
         bad: list[NDArray[np.float64]] = []
         for attempt in range(cfg.max_bin_attempts):
             sel = select_bin_pick_grasp(
@@ -263,31 +312,62 @@ class ScanProcedure:
                 )
             )
             clusters, bin_cloud = observe_bin(self.cell, self.layout, cfg.bin_camera, cfg.cloud)
-            near = [
-                c
-                for c in clusters
-                if np.linalg.norm(c.points.mean(0)[:2] - cluster.points.mean(0)[:2]) < 0.06
-            ]
-            if not near:
-                raise GraspError("the object was lost during the bin pick")
-            cluster = near[0]
+            if not clusters:
+                raise GraspError("the bin looks empty after a failed pick")
+            # the failed grasp may have pushed the object: go on with the cluster nearest to it
+            c0 = cluster.points.mean(axis=0)[:2]
+            cluster = min(clusters, key=lambda c: float(np.linalg.norm(c.points.mean(axis=0)[:2] - c0)))
         raise GraspError(f"bin pick failed {cfg.max_bin_attempts} times")
 
     def _pair(
         self, name: str, cloud: PointCloud, X_WO: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Method 2 over the feasible candidates.
+
+        Feasibility (collision-free IK of pre-grasp, approach, grasp and display pose) is
+        evaluated in cost order on the best candidates first; pairs are then chosen among the
+        feasible ones, so one unreachable side of the object cannot exhaust the search.
+        """
         st, cfg = self.steps, self.config
         st.set_phase(name, "plan_pair")
         t = time.perf_counter()
-        try:
-            pair = select_grasp_pair(cloud, cfg.grasp, st.geometry, feasible=st.feasible_display(X_WO))
-        except NoGraspError as exc:
-            raise NoGraspError(f"no feasible display grasp pair: {exc}") from exc
-        st.extra["pair_plan_ms"] = (time.perf_counter() - t) * 1e3
+        cands = generate_candidates(
+            cloud, cfg.grasp, st.geometry, obstacles=support_points(self.layout, "stage")
+        )
+        scored = score_individual(cands, cloud, cfg.grasp)
+        t_plan = time.perf_counter() - t
+        ok = st.feasible_display(X_WO)
+        if DisplayMethod(cfg.grasp.method) is DisplayMethod.SEQUENTIAL:
+            one = select_sequential_grasp(cloud, 0, cfg.grasp, st.geometry, feasible=ok, candidates=cands)
+            two = select_sequential_grasp(cloud, 1, cfg.grasp, st.geometry, feasible=ok, candidates=cands)
+            first, second = one.grasp.X_WG, two.grasp.X_WG
+            if verticality(first) > verticality(second):  # the more vertical grasp goes second (4.5.2)
+                first, second = second, first
+            st.extra["pair_plan_ms"] = (time.perf_counter() - t) * 1e3
+            st.extra["pair_abs_dot"] = float(abs(first[:3, 0] @ second[:3, 0]))
+            st.last_scored = one.scored
+            self.sink(
+                GraspsChosen(
+                    name,
+                    self.cell.time_s(),
+                    "display_pair",
+                    [first, second],
+                    [one.grasp.cost, two.grasp.cost],
+                )
+            )
+            return first, second
+        feasible, checked = self._pool(cands, scored, ok)
+        st.extra["feasibility_checks"] = checked
+        st.extra["feasible_candidates"] = len(feasible)
+        if len(feasible) < 2:
+            raise NoGraspError(f"only {len(feasible)} feasible display grasp(s) among {checked} checked")
+        t = time.perf_counter()
+        pair = select_grasp_pair(cloud, cfg.grasp, st.geometry, candidates=cands.subset(np.array(feasible)))
+        st.extra["pair_plan_ms"] = (t_plan + time.perf_counter() - t) * 1e3
+        st.extra["candidates_evaluated"] = int(cands.n_generated)
         st.extra["pair_abs_dot"] = float(abs(pair.first.X_WG[:3, 0] @ pair.second.X_WG[:3, 0]))
-        st.last_scored = pair.scored
-        if pair.scored is not None:
-            st.emit_candidates(name, "display_pair", pair.scored)
+        st.last_scored = scored
+        st.emit_candidates(name, "display_pair", scored)
         self.sink(
             GraspsChosen(
                 name,
@@ -299,6 +379,102 @@ class ScanProcedure:
             )
         )
         return pair.first.X_WG, pair.second.X_WG
+
+    def _regrasps(
+        self,
+        name: str,
+        writer: ScanDatasetWriter,
+        cloud_prev: PointCloud,
+        X_WO_prev: NDArray[np.float64],
+        X_WO_expected: NDArray[np.float64],
+    ) -> None:
+        """Method 2.5: while eq. 4.17 fails and the grasp budget allows, display the grasp that adds most.
+
+        Each round re-observes the object, registers it to the previous cloud (the motion the
+        robot expects as prior: the flip of Alg. 3), predicts the gain of feasible candidates
+        (Alg. 2) and executes the one of lowest eq. 4.19 cost.
+        """
+        st, rc = self.steps, self.config.regrasp
+        assert st.tracker is not None
+        k = len(writer.meta.grasps)
+        while rc.enabled and not st.tracker.fully_seen() and k < rc.max_display_grasps:
+            cloud = self._observe(name)
+            X_motion = st.register_to(name, cloud_prev, cloud, X_WO_expected @ invert(X_WO_prev))
+            X_WO = X_motion @ X_WO_prev
+            try:
+                X = self._best_regrasp(name, cloud, X_WO)
+            except NoGraspError as exc:
+                self.sink(Failure(name, self.cell.time_s(), f"no useful regrasp: {exc}", "continue"))
+                return
+            _, X_WO_after = st.display_grasp(name, k, X, X_WO, cloud, writer, flipped=False)
+            cloud_prev, X_WO_prev, X_WO_expected = cloud, X_WO, X_WO_after
+            k = len(writer.meta.grasps)
+
+    def _best_regrasp(self, name: str, cloud: PointCloud, X_WO: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The feasible candidate of lowest eq. 4.19 cost with a worthwhile predicted gain."""
+        st = self.steps
+        assert st.tracker is not None
+        st.set_phase(name, "plan_regrasp")
+        cands, scored, feasible = self._feasible_pool(cloud, X_WO)
+        if not feasible:
+            raise NoGraspError("no feasible grasp")
+        idx = np.array(feasible)
+        X = cands.X_WG[idx]
+        approach = np.stack([st.display_pose(x, X_WO)[:3, 0] for x in X])
+        point = np.asarray(st.display_point(), dtype=np.float64)
+        pred = st.tracker.predict(X, X_WO, scored.cost[idx], approach, point)
+        useful = pred.delta_observed >= self.config.regrasp.min_predicted_gain
+        if not np.any(useful):
+            raise NoGraspError(
+                f"no candidate is predicted to add {self.config.regrasp.min_predicted_gain:.1%}"
+            )
+        best = int(np.argmin(np.where(useful, pred.additional_cost, np.inf)))
+        st.extra.setdefault("regrasp_predicted_gain", []).append(float(pred.delta_observed[best]))
+        self.sink(
+            GraspsChosen(
+                name,
+                self.cell.time_s(),
+                "regrasp",
+                [X[best]],
+                [float(pred.additional_cost[best])],
+                {"predicted_gain": float(pred.delta_observed[best])},
+            )
+        )
+        return X[best]
+
+    def _pool(self, cands: CandidateSet, scored: ScoredGrasps, ok: FeasibleFn) -> tuple[list[int], int]:
+        """Feasible candidates in cost order, at most a quarter of the pool per approach direction."""
+        cfg = self.config
+        feasible: list[int] = []
+        checked = 0
+        per_direction: dict[int, int] = {}
+        quota = max(cfg.feasible_pool // 4, 2)
+        for i in scored.order():
+            if checked >= cfg.max_feasibility_checks or len(feasible) >= cfg.feasible_pool:
+                break
+            X = cands.X_WG[i]
+            if reaches_around(X):
+                continue
+            d = approach_bucket(X)
+            if per_direction.get(d, 0) >= quota:  # enough of this approach direction: diversify
+                continue
+            checked += 1
+            if ok(X):
+                feasible.append(int(i))
+                per_direction[d] = per_direction.get(d, 0) + 1
+        return feasible, checked
+
+    def _feasible_pool(
+        self, cloud: PointCloud, X_WO: NDArray[np.float64]
+    ) -> tuple[CandidateSet, ScoredGrasps, list[int]]:
+        """Candidates on ``cloud``, their Method 2 scores, and the feasible pool."""
+        st, cfg = self.steps, self.config
+        cands = generate_candidates(
+            cloud, cfg.grasp, st.geometry, obstacles=support_points(self.layout, "stage")
+        )
+        scored = score_individual(cands, cloud, cfg.grasp)
+        feasible, _ = self._pool(cands, scored, st.feasible_display(X_WO))
+        return cands, scored, feasible
 
     def _open_dataset(self, name: str) -> ScanDatasetWriter:
         cam = self.cell.cameras()[self.config.display_camera]

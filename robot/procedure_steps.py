@@ -17,12 +17,13 @@ from recon.dataset import FrameRecord, ScanDatasetWriter, ScanMeta
 from robot.arm_planner import ArmPlanner
 from robot.cell import Cell, JointTrajectory, RGBDFrame
 from robot.collision import HeldObject, Pair
+from robot.coverage_tracking import CoverageTracker
 from robot.display import place_flipped_pose
 from robot.errors import GraspError, PlanningError, UnreachableError
 from robot.events import CandidatesScored, EventSink, FrameCaptured, GraspOutcome, GraspsChosen, PhaseChanged
-from robot.grasping import ScoredGrasps, select_stable_grasp
+from robot.grasping import ScoredGrasps, generate_candidates, select_stable_grasp
 from robot.gripper import WSG50
-from robot.perception import WorkspaceLayout
+from robot.perception import WorkspaceLayout, support_points
 from robot.pointcloud import PointCloud
 from robot.registration import register, shift_grasp_if_moved
 from robot.transforms import invert, make_pose
@@ -44,6 +45,10 @@ def _lifted(X: NDArray[np.float64], dz: float) -> NDArray[np.float64]:
     out = X.copy()
     out[2, 3] += dz
     return out
+
+
+def _key(X: NDArray[np.float64]) -> bytes:
+    return np.round(np.asarray(X, dtype=np.float64), 6).tobytes()
 
 
 def _backed_off(X: NDArray[np.float64], d: float) -> NDArray[np.float64]:
@@ -70,6 +75,8 @@ class Steps:
         self.meta: ScanMeta | None = None
         self.last_scored: ScoredGrasps | None = None
         self.held: HeldObject | None = None
+        self.tracker: CoverageTracker | None = None
+        self._pre_q: dict[bytes, NDArray[np.float64]] = {}
         self.begin_object("")
 
     # ------------------------------------------------------------------ bookkeeping
@@ -83,6 +90,7 @@ class Steps:
         self.phase = ""
         self._phase_t0 = self.cell.time_s()
         self.held = None
+        self.tracker = None
 
     def set_phase(self, name: str, phase: str, grasp_index: int = -1) -> None:
         """Enter ``phase``; the time since the last phase change is added to the previous one."""
@@ -116,13 +124,24 @@ class Steps:
         return [(held.body, s) for s in (*SUPPORTS, *others)]
 
     # ------------------------------------------------------------------ motions
+    def escape(self, distance_m: float = 0.06) -> None:
+        """Back the gripper out along its -x without collision checks when the measured state
+        grazes something (the way it came in is free)."""
+        self._sync()
+        q = self.cell.joint_positions()
+        if self.planner.checker.is_free(q, self.held):
+            return
+        X = self.planner.fk(q)
+        self._run(self.planner.line(q, _backed_off(X, distance_m), held=self.held, check_collisions=False))
+
     def go_home(self) -> None:
         """Plan back to the home configuration (carrying nothing)."""
         q = self.cell.joint_positions()
         if float(np.max(np.abs(q - self.home_q))) < 1e-3:
             return
+        self.escape()
         self._sync()
-        self._run(self.planner.to_q(q, self.home_q, None))
+        self._run(self.planner.to_q(self.cell.joint_positions(), self.home_q, None))
 
     def release_if_holding(self) -> None:
         """Open the gripper and back off if it holds something."""
@@ -164,6 +183,8 @@ class Steps:
             if any(np.allclose(X_WG, b, atol=1e-6) for b in exclude):
                 return False
             q = self._ik_ok(_backed_off(X_WG, cfg.approach_m), self.home_q)
+            if q is not None:
+                self._pre_q[_key(X_WG)] = q  # pick() plans to this very solution
             # the approach line too (coarsely): fingers must not graze a wall on the way in
             for frac in (0.6, 0.3, 0.0):
                 if q is None:
@@ -197,7 +218,11 @@ class Steps:
         self._sync()
         self.set_phase(name, f"grasp:{purpose}")
         q = self.cell.joint_positions()
-        traj, _q_pre = self.planner.to_pose(q, _backed_off(X_WG, cfg.approach_m))
+        q_pre = self._pre_q.get(_key(X_WG))
+        if q_pre is not None:
+            traj = self.planner.to_q(q, q_pre, None)
+        else:
+            traj, _ = self.planner.to_pose(q, _backed_off(X_WG, cfg.approach_m))
         self._run(traj)
         allowed = self._object_pairs()
         self._run(self.planner.line(self.cell.joint_positions(), X_WG, allowed=allowed))
@@ -211,16 +236,15 @@ class Steps:
             )
             self.cell.gripper_open()
             self._sync()
+            back = _backed_off(X_WG, cfg.approach_m)  # out the way it came in, even if a finger grazes
             self._run(
-                self.planner.line(
-                    self.cell.joint_positions(), _backed_off(X_WG, cfg.approach_m), allowed=allowed
-                )
+                self.planner.line(self.cell.joint_positions(), back, allowed=allowed, check_collisions=False)
             )
             return False
         X_now = self.planner.fk(self.cell.joint_positions())
         self.held = self.world.held(X_now, self.geometry)
         self._sync()
-        lift = [*self._support_pairs(self.held), *allowed]
+        lift = [*self._support_pairs(self.held), *allowed, *self._finger_support_pairs()]
         self._run(
             self.planner.line(
                 self.cell.joint_positions(),
@@ -241,31 +265,61 @@ class Steps:
         )
         return True
 
+    def _line_from(
+        self,
+        X_start: NDArray[np.float64],
+        X_end: NDArray[np.float64],
+        seed: NDArray[np.float64],
+        held: HeldObject | None,
+        allowed: Sequence[Pair],
+        tries: int = 4,
+    ) -> tuple[NDArray[np.float64], JointTrajectory]:
+        """An IK solution at ``X_start`` from which the straight line to ``X_end`` is collision-free.
+
+        Plans the line before the arm moves there, so a transit never ends where the line
+        down (or in) cannot be done; tries the solution nearest ``seed`` first, then others.
+        """
+        last: Exception | None = None
+        kin = self.planner.kinematics
+        rng = np.random.default_rng(len(self.breakdown))
+        seeds = [seed, self.home_q, *(rng.uniform(kin.lower, kin.upper) for _ in range(max(tries - 2, 0)))]
+        for start_seed in seeds[:tries]:
+            try:
+                q0 = self.planner.ik(X_start, start_seed, held, restarts=4)
+                return q0, self.planner.line(q0, X_end, held=held, allowed=allowed)
+            except PlanningError as exc:
+                last = exc
+        raise PlanningError(
+            f"no collision-free straight line from {np.round(X_start[:3, 3], 3).tolist()}: {last}"
+        )
+
     def put_down(self, name: str, X_WG_place: NDArray[np.float64]) -> None:
         """Carry the held object over ``X_WG_place``, lower it, release, back off."""
         cfg = self.config
         self._sync()
         above = _lifted(X_WG_place, cfg.lift_m)
-        traj, _ = self.planner.to_pose(self.cell.joint_positions(), above, self.held)
-        self._run(traj)
-        allowed = [*self._support_pairs(self.held), *self._object_pairs()]
-        self._run(
-            self.planner.line(
-                self.cell.joint_positions(),
-                _lifted(X_WG_place, cfg.place_drop_m),
-                held=self.held,
-                allowed=allowed,
-            )
+        allowed = [*self._support_pairs(self.held), *self._object_pairs(), *self._finger_support_pairs()]
+        q_above, down = self._line_from(
+            above, _lifted(X_WG_place, cfg.place_drop_m), self.cell.joint_positions(), self.held, allowed
         )
+        self._run(self.planner.to_q(self.cell.joint_positions(), q_above, self.held))
+        self._run(down)
         self.cell.gripper_open()
         self.held = None
         self._sync()
         X = self.planner.fk(self.cell.joint_positions())
+        back = _backed_off(X, cfg.approach_m)
         self._run(
             self.planner.line(
-                self.cell.joint_positions(), _backed_off(X, cfg.approach_m), allowed=self._object_pairs()
+                self.cell.joint_positions(),
+                back,
+                allowed=[*self._object_pairs(), *self._finger_support_pairs()],
             )
         )
+
+    def _finger_support_pairs(self) -> list[Pair]:
+        """Fingers against the supports: allowed where a grasp or a place ends close to them."""
+        return [(sup, f) for sup in SUPPORTS for f in self.planner.config.finger_bodies]
 
     def place_on_stage(self, name: str, X_WG_pick: NDArray[np.float64], bottom_z: float) -> None:
         """Put the object picked with ``X_WG_pick`` on the stage centre, as it stood."""
@@ -297,10 +351,10 @@ class Steps:
         y /= np.linalg.norm(y)
         R = np.stack([x, y, np.cross(x, y)], axis=1)
         p_G_centre = (invert(X_WG) @ X_WO)[:3, 3]
-        point = np.asarray(self._display_point(), dtype=np.float64)
+        point = np.asarray(self.display_point(), dtype=np.float64)
         return make_pose(R, point - x * p_G_centre[0])
 
-    def _display_point(self) -> tuple[float, float, float]:
+    def display_point(self) -> tuple[float, float, float]:
         cam = self.cell.cameras()[self.config.display_camera]
         return tuple(cam.X_WC[:3, 3] + 0.57 * cam.X_WC[:3, 2])  # type: ignore[return-value]
 
@@ -410,6 +464,10 @@ class Steps:
                 )
             else:
                 writer.add_frame(frame.rgb, frame.depth_m, rec)
+            if self.tracker is not None:
+                self.tracker.update(
+                    frame.depth_m, frame.time_s, np.asarray(rec.X_WG), X_GO, rec.gripper_width_m, k
+                )
             imgs = (frame.rgb, frame.depth_m) if cfg.write_frames_to_events else (None, None)
             self.sink(FrameCaptured(name, frame.time_s, writer.n_frames - 1, k, *imgs))
 
@@ -433,10 +491,24 @@ class Steps:
         self.extra["moved"] = bool(moved)
         return res.X_motion, X_next, moved
 
+    def register_to(
+        self, name: str, cloud_prev: PointCloud, cloud: PointCloud, X_prior: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """The object's motion from ``cloud_prev`` to ``cloud`` (``X_prior``: the motion the robot expects)."""
+        self.set_phase(name, "reregister")
+        res = register(cloud_prev, cloud, X_prior=X_prior)
+        self.extra.setdefault("regrasp_registration_fitness", []).append(float(res.fitness))
+        return res.X_motion
+
     def to_output_bin(self, name: str, cloud: PointCloud) -> None:
         """Stable grasp (4.5.1) from the stage, carry to the output bin, release."""
         self.set_phase(name, "to_output_bin")
-        sel = select_stable_grasp(cloud, self.config.grasp, self.geometry, feasible=self.feasible_pick())
+        cands = generate_candidates(
+            cloud, self.config.grasp, self.geometry, obstacles=support_points(self.layout, "stage")
+        )
+        sel = select_stable_grasp(
+            cloud, self.config.grasp, self.geometry, feasible=self.feasible_pick(), candidates=cands
+        )
         self.sink(GraspsChosen(name, self.cell.time_s(), "stable", [sel.grasp.X_WG], [sel.grasp.cost]))
         if not self.pick(name, sel.grasp.X_WG, "stable"):
             raise GraspError("could not pick the object for the output bin")

@@ -6,6 +6,7 @@ clear line and exit with status 2 (bad input) or 1 (anything else).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 from collections.abc import Callable, Iterator
@@ -118,6 +119,66 @@ def sim_capture(
     typer.echo(f"dataset:       {result.dataset_dir}")
     typer.echo(f"contact sheet: {result.contact_sheet}")
     typer.echo(f"frames: {result.n_frames}  sim: {result.sim_s:.1f} s  wall: {result.wall_s:.1f} s")
+
+
+@sim_app.command("run")
+def sim_run(
+    objects: Annotated[
+        str, typer.Option("--objects", help="comma-separated demo names or mesh paths for the input bin")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="folder for the scan datasets (one per object)")],
+    seed: Annotated[int, typer.Option(help="seed of bin placement and noise")] = 0,
+    noise: Annotated[bool, typer.Option(help="D415-like depth noise")] = True,
+    method: Annotated[
+        str, typer.Option(help="display-grasp method: pair (Method 2) or sequential (Method 1)")
+    ] = "pair",
+) -> None:
+    """Fill the input bin, scan every object (bin -> stage -> two displays -> output bin), print a table."""
+    from rich.table import Table
+
+    from robot.grasping import DisplayMethod
+    from robot.sim.scan_run import SimRunConfig, run_sim
+
+    names = tuple(o.strip() for o in objects.split(",") if o.strip())
+    if not names:
+        console.print("[bold red]error:[/] --objects is empty")
+        raise typer.Exit(2)
+    cfg = SimRunConfig(objects=names, seed=seed, depth_noise=noise)
+    with _errors():
+        try:
+            cfg.procedure.grasp = dataclasses.replace(cfg.procedure.grasp, method=DisplayMethod(method))
+        except ValueError:
+            raise InvalidInputError(f"unknown --method {method!r}: use pair or sequential") from None
+    done: list[str] = []
+
+    with _errors(), _progress(f"scanning {len(names)} object(s)") as update:
+
+        def sink(event: object) -> None:
+            from robot.events import ObjectFinished, PhaseChanged
+
+            if isinstance(event, PhaseChanged):
+                update(len(done) / len(names), f"{event.object_name}: {event.phase}")
+            elif isinstance(event, ObjectFinished):
+                done.append(event.object_name)
+                update(min(len(done), len(names)) / len(names), f"{event.object_name}: {event.outcome}")
+
+        result = run_sim(cfg, out, sink)  # type: ignore[arg-type]
+    table = Table(title="scan run")
+    for col in ("object", "sim object", "outcome", "grasps used", "retries", "sim time (s)", "reason"):
+        table.add_column(col)
+    for r in result.reports:
+        table.add_row(
+            r.name,
+            str(r.extra.get("sim_object", "?")),
+            r.outcome,
+            str(r.grasps_used),
+            str(r.retries),
+            f"{r.sim_s:.1f}",
+            r.reason[:60],
+        )
+    Console().print(table)
+    typer.echo("final locations: " + ", ".join(f"{k}: {v}" for k, v in result.final_location.items()))
+    typer.echo(f"wall time: {result.wall_s:.1f} s; datasets under {out}")
 
 
 @app.command("demo")

@@ -11,53 +11,73 @@ writer) are shared with :mod:`robot.sim.demo_objects`.
 from __future__ import annotations
 
 import hashlib
-import io
-import json
 import os
-import shutil
-import subprocess
-import sys
-import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
 
-import fast_simplification
 import numpy as np
 import trimesh
-import xatlas
 from numpy.typing import NDArray
 from PIL import Image
 
+from recon import collision as _collision
+from recon.collision import (
+    SIM_COLLISION,
+    CollisionConfig,
+    Piece,
+    content_hash,
+    convex_piece,
+    decomposition_params,
+    default_cache_dir,
+    is_closed_oriented,
+)
+from recon.collision import run_coacd as _run_coacd
+from recon.uv_bake import (
+    BAKE_TEXTURE_PX,
+    bake_texture,
+    rasterize_uv,
+    unwrap_uv,
+    write_textured_obj,
+)
+from recon.uv_bake import atomic_dir as _atomic_dir
 from robot.errors import InvalidInputError, MeshError, UnknownNameError
 from robot.sim.object_asset import ObjectAsset
 
+__all__ = [
+    "BAKE_TEXTURE_PX",
+    "CollisionConfig",
+    "Piece",
+    "bake_texture",
+    "check_mesh",
+    "closed_colour_mesh",
+    "content_hash",
+    "convex_piece",
+    "decompose",
+    "decomposition_params",
+    "default_cache_dir",
+    "is_closed_oriented",
+    "load_mesh",
+    "merge_positions",
+    "merged_geometry",
+    "prepare_object",
+    "prepare_visual",
+    "rasterize_uv",
+    "unwrap_uv",
+    "write_textured_obj",
+]
+
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
-Piece = tuple[F64, I64]
 
 SUPPORTED_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
 MAX_SIDE_M = 2.0
 MIN_SIDE_M = 0.005
-BAKE_TEXTURE_PX = 1024
 MAX_TEXTURE_PX = 2048
-DECIMATE_FACES = 4000
-MAX_PIECE_VERTICES = 64
-MIN_DECOMPOSE_SIDE_M = 0.015
-CONVEX_VOLUME_RATIO = 0.99
-COACD_TIMEOUT_S = 120.0
-COACD_PARAMS: dict[str, object] = {
-    "threshold": 0.08,
-    "max_convex_hull": 16,
-    "preprocess_mode": "on",  # set to "off" for closed, oriented meshes (keeps thin walls, 5x faster)
-    "preprocess_resolution": 50,
-    "resolution": 500,
-    "mcts_nodes": 10,
-    "mcts_iterations": 30,
-    "mcts_max_depth": 2,
-    "merge": True,
-    "decimate": False,  # CoACD's own hull decimation shrinks pieces; convex_piece() caps vertices instead
-}
+DECIMATE_FACES = SIM_COLLISION.decimate_faces
+MAX_PIECE_VERTICES = SIM_COLLISION.max_hull_vertices
+MIN_DECOMPOSE_SIDE_M = SIM_COLLISION.min_decompose_side_m
+CONVEX_VOLUME_RATIO = SIM_COLLISION.convex_volume_ratio
+COACD_TIMEOUT_S = SIM_COLLISION.timeout_s
 _CACHE_VERSION = "scancell-objects-v1"
 _GENERIC_STEMS = {"mesh", "model", "textured", "scene", "untitled", "object"}
 
@@ -129,290 +149,7 @@ def closed_colour_mesh(textured: trimesh.Trimesh) -> trimesh.Trimesh:
     return trimesh.Trimesh(pos, faces, vertex_colors=colours, process=False)
 
 
-def is_closed_oriented(mesh: trimesh.Trimesh) -> bool:
-    """True if every directed edge a->b is matched by an edge b->a: a closed, consistently
-    oriented surface (non-manifold edges allowed), whose divergence-theorem volume is valid."""
-    f = np.asarray(mesh.faces, dtype=np.int64)
-    if len(f) == 0:
-        return False
-    e = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    n = int(e.max()) + 1
-    return bool(np.array_equal(np.sort(e[:, 0] * n + e[:, 1]), np.sort(e[:, 1] * n + e[:, 0])))
-
-
-# ---------------------------------------------------------------- texture helpers
-
-
-def unwrap_uv(
-    vertices: NDArray[np.float64],
-    faces: NDArray[np.int64],
-    resolution: int = BAKE_TEXTURE_PX,
-    padding: int = 4,
-) -> tuple[I64, I64, F64]:
-    """UV-unwrap with xatlas into one square atlas of ``resolution`` px.
-
-    Returns (vmapping, uv_faces, uvs): new vertex i copies position ``vertices[vmapping[i]]``
-    and has UV ``uvs[i]`` (OBJ convention, v up from the image bottom, in [0, 1]).
-    """
-    v32 = np.ascontiguousarray(vertices, dtype=np.float32)
-    f32 = np.ascontiguousarray(faces, dtype=np.uint32)
-    area = float(trimesh.triangles.area(np.asarray(vertices)[np.asarray(faces)]).sum())
-    tpu = np.sqrt(0.7 * resolution * resolution / max(area, 1e-12))
-    for _ in range(20):
-        atlas = xatlas.Atlas()
-        atlas.add_mesh(v32, f32)
-        pack = xatlas.PackOptions()
-        pack.resolution, pack.padding, pack.bilinear = resolution, padding, True
-        pack.texels_per_unit = float(tpu)
-        atlas.generate(xatlas.ChartOptions(), pack)
-        if atlas.atlas_count == 1:
-            break
-        tpu *= 0.92
-    else:
-        raise MeshError("xatlas could not pack the UV charts into one atlas")
-    vmapping, uv_faces, uvs = atlas[0]
-    return vmapping.astype(np.int64), uv_faces.astype(np.int64), uvs.astype(np.float64)
-
-
-def rasterize_uv(
-    uvs: NDArray[np.float64], uv_faces: NDArray[np.int64], resolution: int
-) -> tuple[I64, I64, F64]:
-    """Texels whose centres lie in a UV triangle: (flat pixel index, face index, barycentrics (K, 3)).
-
-    Pixel (row r, column c) has its centre at u = (c + 0.5) / W, v = 1 - (r + 0.5) / H.
-    Vectorised over triangles (in chunks) and texels.
-    """
-    res = int(resolution)
-    tri = np.asarray(uvs, dtype=np.float64)[np.asarray(uv_faces)]  # (F, 3, 2)
-    xy = np.stack([tri[..., 0] * res - 0.5, (1.0 - tri[..., 1]) * res - 0.5], axis=-1)
-    out_pix, out_face, out_bary = [], [], []
-    chunk = 20000
-    for s in range(0, len(xy), chunk):
-        t = xy[s : s + chunk]
-        lo = np.clip(np.ceil(t.min(axis=1)), 0, res - 1).astype(np.int64)
-        hi = np.clip(np.floor(t.max(axis=1)), 0, res - 1).astype(np.int64)
-        w, h = np.maximum(hi[:, 0] - lo[:, 0] + 1, 0), np.maximum(hi[:, 1] - lo[:, 1] + 1, 0)
-        n = w * h
-        fid = np.repeat(np.arange(len(t)), n)
-        local = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
-        px = lo[fid, 0] + local % np.maximum(w[fid], 1)
-        py = lo[fid, 1] + local // np.maximum(w[fid], 1)
-        a, b, c = t[fid, 0], t[fid, 1], t[fid, 2]
-        den = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
-        ok = np.abs(den) > 1e-12
-        den = np.where(ok, den, 1.0)
-        l0 = ((b[:, 1] - c[:, 1]) * (px - c[:, 0]) + (c[:, 0] - b[:, 0]) * (py - c[:, 1])) / den
-        l1 = ((c[:, 1] - a[:, 1]) * (px - c[:, 0]) + (a[:, 0] - c[:, 0]) * (py - c[:, 1])) / den
-        bary = np.stack([l0, l1, 1.0 - l0 - l1], axis=1)
-        inside = ok & np.all(bary >= -1e-9, axis=1)
-        out_pix.append(py[inside] * res + px[inside])
-        out_face.append(fid[inside] + s)
-        out_bary.append(bary[inside])
-    return np.concatenate(out_pix), np.concatenate(out_face), np.concatenate(out_bary)
-
-
-def bake_texture(
-    uvs: NDArray[np.float64],
-    uv_faces: NDArray[np.int64],
-    colour_fn: Callable[[I64, F64], NDArray[np.uint8]],
-    resolution: int = BAKE_TEXTURE_PX,
-) -> NDArray[np.uint8]:
-    """Bake an (H, W, 3) uint8 texture: ``colour_fn(face_index, barycentrics) -> (K, 3) uint8`` per texel.
-
-    Texels outside every UV island take the colour of the nearest covered texel, so
-    bilinear filtering and mipmaps show no seams.
-    """
-    from scipy import ndimage
-
-    res = int(resolution)
-    pix, face, bary = rasterize_uv(uvs, uv_faces, res)
-    flat = np.zeros((res * res, 3), dtype=np.uint8)
-    flat[pix] = colour_fn(face, bary)
-    covered = np.zeros(res * res, dtype=bool)
-    covered[pix] = True
-    img = flat.reshape(res, res, 3)
-    mask = covered.reshape(res, res)
-    if mask.any() and not mask.all():
-        _, (ri, ci) = ndimage.distance_transform_edt(~mask, return_indices=True)
-        img = img[ri, ci]
-    return img
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; caches may be shared
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _atomic_dir(final: Path, marker: str, writer: Callable[[Path], object]) -> bool:
-    """Fill folder ``final`` with ``writer(tmp)`` in a temporary sibling, then rename it into place.
-
-    A folder that exists is complete (``marker`` is a file inside it). Returns True on a cache hit.
-    """
-    if (final / marker).is_file():
-        return True
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}.tmp-"))
-    try:
-        writer(tmp)
-        os.chmod(tmp, 0o755)  # mkdtemp makes 0700 folders
-        os.rename(tmp, final)
-    except OSError:
-        if not (final / marker).is_file():  # another process won the race: keep its folder
-            raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return False
-
-
-def write_textured_obj(
-    obj_path: Path,
-    vertices: NDArray[np.float64],
-    faces: NDArray[np.int64],
-    uvs: NDArray[np.float64] | None = None,
-    uv_faces: NDArray[np.int64] | None = None,
-    texture: NDArray[np.uint8] | Image.Image | None = None,
-) -> None:
-    """Write OBJ (v, vt, ``f v/vt``) + MTL + PNG named after ``obj_path``'s stem, each atomically.
-
-    Positions in metres, frame unchanged. Without ``uvs`` the OBJ has no ``vt`` and no texture.
-    """
-    obj_path = Path(obj_path)
-    stem = obj_path.stem
-    lines = [f"# scancell object, metres\nmtllib {stem}.mtl\nusemtl material_0"]
-    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in np.asarray(vertices, dtype=np.float64)]
-    mtl = "newmtl material_0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\n"
-    f1 = np.asarray(faces, dtype=np.int64) + 1
-    if uvs is not None and uv_faces is not None and texture is not None:
-        lines += [f"vt {u:.9g} {v:.9g}" for u, v in np.asarray(uvs, dtype=np.float64)]
-        t1 = np.asarray(uv_faces, dtype=np.int64) + 1
-        lines += [f"f {a}/{d} {b}/{e} {c}/{g}" for (a, b, c), (d, e, g) in zip(f1, t1, strict=True)]
-        mtl += f"map_Kd {stem}.png\n"
-        image = texture if isinstance(texture, Image.Image) else Image.fromarray(np.asarray(texture))
-        buf = _png_bytes(image.convert("RGB"))
-        _atomic_write(obj_path.with_suffix(".png"), buf)
-    else:
-        lines += [f"f {a} {b} {c}" for a, b, c in f1]
-    _atomic_write(obj_path.with_suffix(".mtl"), mtl.encode())
-    _atomic_write(obj_path, ("\n".join(lines) + "\n").encode())
-
-
-def _png_bytes(image: Image.Image) -> bytes:
-    buf = io.BytesIO()
-    image.save(buf, format="PNG", compress_level=6)
-    return buf.getvalue()
-
-
-# ---------------------------------------------------------------- collision
-
-_COACD_SCRIPT = r"""
-import json, sys
-import numpy as np
-import coacd
-coacd.set_log_level("error")
-d = np.load(sys.argv[1])
-parts = coacd.run_coacd(coacd.Mesh(d["vertices"], d["faces"]), **json.loads(str(d["params"])))
-out = {"n": np.array(len(parts))}
-for i, (v, f) in enumerate(parts):
-    out[f"v{i}"] = np.asarray(v, dtype=np.float64)
-    out[f"f{i}"] = np.asarray(f, dtype=np.int64)
-np.savez(sys.argv[2], **out)
-"""
-
-
-def _run_coacd(vertices: F64, faces: I64, params: dict[str, object], timeout_s: float) -> list[Piece]:
-    """Run CoACD in a child process bounded by ``timeout_s`` (raises TimeoutError or RuntimeError)."""
-    with tempfile.TemporaryDirectory(prefix="scancell-coacd-") as tmp:
-        inp, out = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
-        np.savez(inp, vertices=vertices, faces=faces, params=np.array(json.dumps(params)))
-        try:
-            proc = subprocess.run(
-                [sys.executable, "-c", _COACD_SCRIPT, str(inp), str(out)],
-                capture_output=True,
-                timeout=timeout_s,
-                check=False,
-            )
-        except subprocess.TimeoutExpired as exc:
-            raise TimeoutError(f"CoACD took longer than {timeout_s:g} s") from exc
-        if proc.returncode != 0 or not out.is_file():
-            tail = proc.stderr.decode(errors="replace").strip()[-500:]
-            raise RuntimeError(f"CoACD failed (exit {proc.returncode}): {tail}")
-        with np.load(out) as d:
-            return [(d[f"v{i}"], d[f"f{i}"]) for i in range(int(d["n"]))]
-
-
-def convex_piece(points: NDArray[np.float64], max_vertices: int = MAX_PIECE_VERTICES) -> Piece | None:
-    """Convex hull (V, F) of points with at most ``max_vertices`` vertices, or None if degenerate.
-
-    A hull with more vertices is replaced by the hull of a farthest-point subset of its vertices.
-    """
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    if len(pts) < 4:
-        return None
-    try:
-        hull = trimesh.convex.convex_hull(pts)
-        if len(hull.vertices) > max_vertices:
-            hull = trimesh.convex.convex_hull(_farthest_points(np.asarray(hull.vertices), max_vertices))
-    except Exception:  # qhull rejects flat or degenerate point sets
-        return None
-    if len(hull.faces) < 4 or not hull.volume > 1e-12:
-        return None
-    return np.asarray(hull.vertices, dtype=np.float64), np.asarray(hull.faces, dtype=np.int64)
-
-
-def _farthest_points(points: F64, k: int) -> F64:
-    chosen = [int(np.argmax(np.linalg.norm(points - points.mean(axis=0), axis=1)))]
-    dist = np.linalg.norm(points - points[chosen[0]], axis=1)
-    for _ in range(k - 1):
-        chosen.append(int(np.argmax(dist)))
-        dist = np.minimum(dist, np.linalg.norm(points - points[chosen[-1]], axis=1))
-    return points[chosen]
-
-
-def default_cache_dir() -> Path:
-    """Cache folder: $SCANCELL_CACHE_DIR, else ~/.cache/scancell."""
-    env = os.environ.get("SCANCELL_CACHE_DIR")
-    return Path(env) if env else Path.home() / ".cache" / "scancell"
-
-
-def decomposition_params(seed: int = 0) -> dict[str, object]:
-    """Every parameter that changes the collision pieces (part of the cache key)."""
-    return {
-        "coacd": {**COACD_PARAMS, "seed": int(seed)},
-        "decimate_faces": DECIMATE_FACES,
-        "max_piece_vertices": MAX_PIECE_VERTICES,
-        "min_decompose_side_m": MIN_DECOMPOSE_SIDE_M,
-        "convex_volume_ratio": CONVEX_VOLUME_RATIO,
-        "version": _CACHE_VERSION,
-    }
-
-
-def content_hash(geometry: trimesh.Trimesh, params: dict[str, object]) -> str:
-    """sha256 of the vertices (float64) and faces (int64) bytes plus the decomposition params."""
-    h = hashlib.sha256()
-    h.update(np.ascontiguousarray(geometry.vertices, dtype="<f8").tobytes())
-    h.update(np.ascontiguousarray(geometry.faces, dtype="<i8").tobytes())
-    h.update(json.dumps(params, sort_keys=True).encode())
-    return h.hexdigest()
-
-
-def _read_pieces(path: Path) -> tuple[list[Piece], dict[str, object]] | None:
-    try:
-        with np.load(path, allow_pickle=False) as d:
-            pieces = [
-                (d[f"v{i}"].astype(np.float64), d[f"f{i}"].astype(np.int64)) for i in range(int(d["n"]))
-            ]
-            info: dict[str, object] = json.loads(str(d["info"]))
-    except Exception:  # truncated or foreign file: recompute
-        return None
-    return (pieces, info) if pieces else None
+# ---------------------------------------------------------------- collision (recon.collision)
 
 
 def decompose(
@@ -422,70 +159,16 @@ def decompose(
     cache_dir: str | os.PathLike[str] | None = None,
     timeout_s: float = COACD_TIMEOUT_S,
 ) -> tuple[list[Piece], dict[str, object]]:
-    """Convex pieces (V, F) in the mesh frame (m) of a geometry, cached by content hash.
-
-    CoACD on a copy decimated to <= DECIMATE_FACES faces, in a child process bounded by
-    ``timeout_s``. Tiny or (nearly) convex meshes, and failed runs, get the convex hull;
-    ``info["method"]``/``info["reason"]`` say which. Timed-out runs are not cached.
-    """
-    params = decomposition_params(seed)
-    key = content_hash(geometry, params)
-    path = Path(cache_dir or default_cache_dir()) / key / "collision.npz"
-    cached = _read_pieces(path) if path.is_file() else None
-    if cached is not None:
-        return cached[0], {**cached[1], "cache_hit": True, "content_hash": key}
-    t0 = time.perf_counter()
-    pieces: list[Piece] = []
-    info: dict[str, object] = {"method": "convex_hull", "decomposed_faces": 0, "preprocess_mode": ""}
-    closed = is_closed_oriented(geometry)
-    cacheable = True
-    if float(np.max(geometry.extents)) < MIN_DECOMPOSE_SIDE_M:
-        info["reason"] = "tiny mesh"
-    elif closed and abs(geometry.volume) >= CONVEX_VOLUME_RATIO * geometry.convex_hull.volume:
-        info["reason"] = "mesh is convex"
-    else:
-        pieces, cacheable, extra = _coacd_pieces(geometry, dict(params["coacd"]), timeout_s)  # type: ignore[call-overload]
-        info.update(extra)
-    if not pieces:
-        hull = convex_piece(np.asarray(geometry.vertices))
-        if hull is None:
-            raise MeshError("mesh is flat or degenerate: its convex hull has no volume")
-        pieces = [hull]
-    info.update(n_pieces=len(pieces), time_s=round(time.perf_counter() - t0, 3))
-    if cacheable:
-        arrays: dict[str, NDArray[np.generic]] = {
-            "n": np.array(len(pieces)),
-            "info": np.array(json.dumps(info)),
-        }
-        for i, (pv, pf) in enumerate(pieces):
-            arrays[f"v{i}"], arrays[f"f{i}"] = pv, pf
-        buf = io.BytesIO()
-        np.savez(buf, **arrays)  # type: ignore[arg-type]
-        _atomic_write(path, buf.getvalue())
-    return pieces, {**info, "cache_hit": False, "content_hash": key}
-
-
-def _coacd_pieces(
-    geometry: trimesh.Trimesh, params: dict[str, object], timeout_s: float
-) -> tuple[list[Piece], bool, dict[str, object]]:
-    """CoACD on the geometry decimated to DECIMATE_FACES: (capped pieces, cacheable, info)."""
-    v, f = np.asarray(geometry.vertices, np.float64), np.asarray(geometry.faces, np.int64)
-    if len(f) > DECIMATE_FACES:
-        v, f = fast_simplification.simplify(v, f, target_count=DECIMATE_FACES)
-        v, f = np.asarray(v, np.float64), np.asarray(f, np.int64)
-    # A closed, oriented input needs no remeshing (which would erode thin walls and is slow).
-    params["preprocess_mode"] = "off" if is_closed_oriented(trimesh.Trimesh(v, f, process=False)) else "on"
-    info: dict[str, object] = {"decomposed_faces": len(f), "preprocess_mode": params["preprocess_mode"]}
-    try:
-        raw = _run_coacd(v, f, params, timeout_s)
-    except TimeoutError as exc:
-        return [], False, {**info, "reason": str(exc)}
-    except (RuntimeError, OSError, ValueError) as exc:
-        return [], True, {**info, "reason": f"CoACD failed: {exc}"}
-    pieces = [p for p in (convex_piece(rv) for rv, _ in raw) if p is not None]
-    if not pieces:
-        return [], True, {**info, "reason": "CoACD returned no usable piece"}
-    return pieces, True, {**info, "method": "coacd", "reason": ""}
+    """Convex pieces (V, F) in the mesh frame (m), cached: :func:`recon.collision.decompose` with the
+    simulator's settings (:data:`recon.collision.SIM_COLLISION`)."""
+    return _collision.decompose(
+        geometry,
+        seed=seed,
+        cache_dir=cache_dir,
+        timeout_s=timeout_s,
+        config=SIM_COLLISION,
+        coacd_runner=_run_coacd,
+    )
 
 
 # ---------------------------------------------------------------- visual

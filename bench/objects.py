@@ -1,0 +1,27 @@
+"""Which objects a benchmark runs on: ``--objects DIR`` (one sub-folder per object with a textured
+mesh in metres) or, by default, the generated demo objects."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply")
+
+
+def object_sources(objects_dir: Path | None) -> list[tuple[str, str]]:
+    """(name, source) pairs: a demo object name or a mesh path per object."""
+    if objects_dir is None:
+        from robot.sim.demo_objects import demo_object_names
+
+        return [(n, n) for n in demo_object_names()]
+    root = Path(objects_dir)
+    if not root.is_dir():
+        raise SystemExit(f"--objects {root}: not a folder")
+    out = []
+    for sub in sorted(p for p in root.iterdir() if p.is_dir()):
+        meshes = sorted(p for p in sub.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+        if meshes:
+            out.append((sub.name, str(meshes[0])))
+    if not out:
+        raise SystemExit(f"--objects {root}: no sub-folder holds a mesh ({', '.join(MESH_SUFFIXES)})")
+    return out

@@ -1,0 +1,198 @@
+"""The confidence map in the scan loop: online updates during displays and regrasp choice.
+
+:class:`CoverageTracker` owns one object's :class:`~robot.coverage.ConfidenceMap`. During
+a display it updates the map with every captured frame, using the pose the robot knows
+(``X_WO = X_WG(q) @ X_GO`` from kinematics and the grasp) and the gripper mask projected
+from the gripper's geometry (Alg. 1). Between grasps it predicts, for many candidate
+grasps at once, how much each would add (Alg. 2) and picks the best by eq. 4.19
+(Method 2.5). Units: m, rad; poses in the world W, the map frame M is the object frame
+at initialisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robot.cell import CameraInfo
+from robot.coverage import ConfidenceMap, CoverageConfig
+from robot.coverage_predict import DisplayModel, GraspPrediction, gripper_mask_from_geometry
+from robot.events import Event, EventSink
+from robot.gripper import WSG50, GripperGeometry
+from robot.pointcloud import PointCloud
+from robot.transforms import invert
+
+
+@dataclass
+class CoverageUpdated(Event):
+    """The confidence map changed: observed fraction (eq. 4.17) and, every few frames, the voxels."""
+
+    observed_fraction: float
+    grasp_index: int
+    positions_W: NDArray[np.float64] | None = None
+    confidence: NDArray[np.float64] | None = None
+
+
+@dataclass
+class RegraspConfig:
+    """Method 2.5: extra grasps while the map says surface is unseen."""
+
+    enabled: bool = True
+    """Run the regrasp loop after the pair."""
+    max_display_grasps: int = 4
+    """Display grasps in all, the pair included (the grasp budget)."""
+    min_predicted_gain: float = 0.005
+    """Candidates predicted to add less than this fraction are not worth a regrasp."""
+    publish_every: int = 10
+    """Attach voxel arrays to every n-th CoverageUpdated event."""
+    coverage: CoverageConfig = field(default_factory=CoverageConfig)
+    """The confidence map."""
+
+
+class CoverageTracker:
+    """One object's confidence map and its history."""
+
+    def __init__(
+        self,
+        cloud: PointCloud,
+        X_WO0: NDArray[np.float64],
+        camera: CameraInfo,
+        config: RegraspConfig,
+        sink: EventSink,
+        name: str,
+        geometry: GripperGeometry = WSG50,
+    ) -> None:
+        self.config = config
+        self.camera = camera
+        self.geometry = geometry
+        self.sink = sink
+        self.name = name
+        self.map = ConfidenceMap.from_cloud(cloud.points, cloud.normals, X_WO0, config.coverage)
+        self.history: list[tuple[float, float]] = [(0.0, 0.0)]
+        """(cell time s, observed fraction) after each update."""
+        self._frames = 0
+        self.observed_after_pair: float | None = None
+
+    @property
+    def observed(self) -> float:
+        """Observed fraction now (eq. 4.17)."""
+        return self.map.observed_fraction()
+
+    def fully_seen(self) -> bool:
+        """Eq. 4.17 holds."""
+        return self.map.is_fully_seen()
+
+    def update(
+        self,
+        depth_m: NDArray[np.float32],
+        time_s: float,
+        X_WG: NDArray[np.float64],
+        X_GO: NDArray[np.float64],
+        opening_m: float,
+        grasp_index: int,
+    ) -> float:
+        """Alg. 1 for one display frame, with the robot's pose knowledge; returns the observed fraction."""
+        cam = self.camera
+        mask = gripper_mask_from_geometry(
+            cam.K, cam.X_WC, X_WG, self.geometry, opening_m, (cam.height, cam.width), dilate_px=3.0
+        )
+        X_WO = X_WG @ X_GO
+        self.map.update(depth_m, cam.K, cam.X_WC, X_WO, mask, (cam.height, cam.width))
+        frac = self.observed
+        self.history.append((time_s, frac))
+        self._frames += 1
+        publish = self._frames % max(self.config.publish_every, 1) == 0
+        arrays = self.map.to_arrays(X_WO) if publish else None
+        self.sink(
+            CoverageUpdated(
+                self.name,
+                time_s,
+                frac,
+                grasp_index,
+                None if arrays is None else arrays.positions_W,
+                None if arrays is None else arrays.confidence,
+            )
+        )
+        return frac
+
+    def display_model(
+        self, approach_W: NDArray[np.float64], display_point_W: NDArray[np.float64]
+    ) -> DisplayModel:
+        """How a grasp with this display approach is shown to the camera."""
+        a = approach_W / np.linalg.norm(approach_W)
+        up = np.array([1.0, 0.0, 0.0]) if abs(a[2]) > 0.5 else np.array([0.0, 0.0, 1.0])
+        closing = np.cross(up, a)
+        cam = self.camera
+        return DisplayModel(
+            cam.X_WC,
+            cam.K,
+            (cam.height, cam.width),
+            np.asarray(display_point_W, dtype=np.float64),
+            a,
+            closing / np.linalg.norm(closing),
+            geometry=self.geometry,
+        )
+
+    def predict(
+        self,
+        X_WG: NDArray[np.float64],
+        X_WO_now: NDArray[np.float64],
+        individual_cost: NDArray[np.float64],
+        display_approach: NDArray[np.float64],
+        display_point_W: NDArray[np.float64],
+    ) -> GraspPrediction:
+        """Alg. 2 for candidates (n, 4, 4) in W on the object now at ``X_WO_now``; candidates sharing a
+        display approach (rows of ``display_approach``) are predicted together."""
+        X_MG = np.einsum("ij,njk->nik", invert(X_WO_now), X_WG)
+        n = len(X_WG)
+        delta = np.zeros(n)
+        cost4_19 = np.zeros(n)
+        keys = [tuple(np.round(a, 3)) for a in display_approach]
+        for key in sorted(set(keys)):
+            idx = np.array([i for i, k in enumerate(keys) if k == key])
+            pred = self.map.predict_gain(
+                X_MG[idx], self.display_model(np.asarray(key), display_point_W), individual_cost[idx]
+            )
+            delta[idx] = pred.delta_observed
+            cost4_19[idx] = pred.additional_cost
+        return GraspPrediction(
+            self.observed,
+            self.observed + delta,
+            delta,
+            cost4_19 - individual_cost,
+            individual_cost,
+            cost4_19,
+            np.zeros(n),
+        )
+
+    def summary(self) -> dict[str, Any]:
+        """Figures for the dataset's meta.json."""
+        patch = self.map.largest_unobserved_patch()
+        return {
+            "observed_after_pair": self.observed_after_pair,
+            "observed_final": self.observed,
+            "fully_seen": self.fully_seen(),
+            "n_voxels": int(self.map.n_voxels),
+            "voxel_size_m": float(self.map.config.voxel_size_m),
+            "history": [
+                [round(t, 3), round(f, 4)] for t, f in self.history[:: max(len(self.history) // 200, 1)]
+            ],
+            "largest_unobserved_patch": None
+            if patch is None
+            else {
+                "n_voxels": patch.n_voxels,
+                "area_m2": patch.area_m2,
+                "centroid_M": patch.centroid_M.tolist(),
+                "mean_normal_M": patch.mean_normal_M.tolist(),
+            },
+        }
+
+    def save(self, folder: Path) -> Path:
+        """Write the map (positions, normals, confidences) as coverage.npz in ``folder``."""
+        path = folder / "coverage.npz"
+        self.map.save(path)
+        return path
