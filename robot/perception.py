@@ -39,6 +39,8 @@ class WorkspaceLayout:
     """Inner size x, y and wall height of the bins."""
     bin_floor_z_m: float
     """Height of the bins' inner floor."""
+    stage_rim_m: tuple[float, float] = (0.0, 0.0)
+    """Height and thickness of the lip around the stage top."""
 
     @property
     def stage_top_z_m(self) -> float:
@@ -109,6 +111,13 @@ def observe_stage(
         [cx + sx / 2 + cfg.stage_margin_m, cy + sy / 2 + cfg.stage_margin_m, top + cfg.max_height_m]
     )
     cloud = merge([_camera_cloud(cell, cam, lo, hi, cfg) for cam in cameras], cfg)
+    rim_h, rim_t = layout.stage_rim_m
+    if rim_h > 0 and len(cloud):  # the lip around the stage is furniture, not object
+        d = np.abs(cloud.points[:, :2] - np.array([cx, cy]))
+        on_rim = np.any(d > np.array([sx, sy]) / 2 - rim_t - 0.004, axis=1) & (
+            cloud.points[:, 2] < top + rim_h + 0.004
+        )
+        cloud = cloud.select(~on_rim)
     if len(cloud) > 3 * cfg.min_cluster_points:  # keep the object, drop stray specks (e.g. a finger tip)
         clusters = euclidean_clusters(cloud, cfg.cluster_tolerance_m, cfg.min_cluster_points)
         if clusters:
@@ -150,7 +159,15 @@ def support_points(layout: WorkspaceLayout, where: str, spacing_m: float = 0.008
         cx, cy = layout.stage_center_xy_m
         sx, sy, top = layout.stage_size_m
         m = 0.04
-        return grid(cx - sx / 2 - m, cx + sx / 2 + m, cy - sy / 2 - m, cy + sy / 2 + m, top)
+        pts = [grid(cx - sx / 2 - m, cx + sx / 2 + m, cy - sy / 2 - m, cy + sy / 2 + m, top)]
+        rim_h, rim_t = layout.stage_rim_m
+        if rim_h > 0:
+            band = grid(cx - sx / 2, cx + sx / 2, cy - sy / 2, cy + sy / 2, top + rim_h)
+            edge = np.any(
+                np.abs(band[:, :2] - np.array([cx, cy])) > np.array([sx, sy]) / 2 - rim_t - 1e-9, axis=1
+            )
+            pts.append(band[edge])
+        return np.vstack(pts)
     cx, cy = layout.input_bin_center_xy_m if where == "input" else layout.output_bin_center_xy_m
     ix, iy, wall = layout.bin_inner_size_m
     floor = grid(cx - ix / 2, cx + ix / 2, cy - iy / 2, cy + iy / 2, layout.bin_floor_z_m)

@@ -55,6 +55,7 @@ def layout_of(scene: SceneConfig) -> WorkspaceLayout:
         scene.output_bin_center_xy_m,
         scene.bin_inner_size_m,
         scene.bin_wall_m,
+        scene.stage_rim_m,
     )
 
 

@@ -92,6 +92,8 @@ class SceneConfig:
     """Centre of the scanning stage (regrasp platform)."""
     stage_size_m: tuple[float, float, float] = (0.16, 0.16, 0.12)
     """Stage size x, y and height (its top is at z = height)."""
+    stage_rim_m: tuple[float, float] = (0.008, 0.006)
+    """Height and thickness of the lip around the stage top (0 height: none)."""
     display_point_W: tuple[float, float, float] = (0.62, 0.0, 0.42)
     """Point in free space where the arm presents the object to the scan camera."""
     scan_camera: CameraConfig = field(
@@ -266,6 +268,18 @@ def build_spec(config: SceneConfig | None = None) -> mujoco.MjSpec:
     sx_, sy_, sh = cfg.stage_size_m
     stage = wb.add_body(name="stage", pos=[*cfg.stage_center_xy_m, 0.0])
     _box(stage, "stage_top", (0, 0, sh / 2), (sx_ / 2, sy_ / 2, sh / 2), (0.85, 0.85, 0.82, 1.0))
+    rim_h, rim_t = cfg.stage_rim_m
+    if rim_h > 0:  # a low lip so round objects put down on their side do not roll off
+        rim_rgba = (0.7, 0.7, 0.68, 1.0)
+        for i, (cx_, cy_, hx, hy) in enumerate(
+            (
+                (sx_ / 2 - rim_t / 2, 0.0, rim_t / 2, sy_ / 2),
+                (-sx_ / 2 + rim_t / 2, 0.0, rim_t / 2, sy_ / 2),
+                (0.0, sy_ / 2 - rim_t / 2, sx_ / 2, rim_t / 2),
+                (0.0, -sy_ / 2 + rim_t / 2, sx_ / 2, rim_t / 2),
+            )
+        ):
+            _box(stage, f"stage_rim_{i}", (cx_, cy_, sh + rim_h / 2), (hx, hy, rim_h / 2), rim_rgba)
     for name, pos, d in (
         ("key", (1.0, -1.0, 2.5), (-0.4, 0.4, -1.0)),
         ("fill", (-0.5, 1.0, 2.0), (0.3, -0.4, -1.0)),
