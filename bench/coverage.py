@@ -1,0 +1,140 @@
+"""The voxel confidence map: update and prediction speed, and coverage reached in the loop.
+
+    python -m bench.coverage [--objects DIR] --json bench/results/coverage.json [--no-loop]
+
+- ``update_ms``: Alg. 1 for one 640x480 frame on a 5 mm map of a 20 cm object (median of 30);
+- ``predict_ms``: Alg. 2, 8 display views of one candidate, every voxel still unseen (median of 10);
+- per object, from the scan loop: ``observed_after_pair``, ``observed_final``, ``grasps_used``
+  (display grasps) and a before/after picture of the map around the first regrasp.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import open3d as o3d
+
+from bench.objects import object_sources
+from bench.report import write_results
+from robot.coverage import ConfidenceMap
+from robot.coverage_predict import DisplayModel
+from robot.sim.scan_run import SimRunConfig, run_sim
+from robot.transforms import look_at, make_pose, rot_z, transform_points
+
+K = np.array([[616.0, 0.0, 319.5], [0.0, 616.0, 239.5], [0.0, 0.0, 1.0]])
+
+
+def _median_ms(fn: Callable[[], object], n: int) -> float:
+    out = []
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t) * 1e3)
+    return statistics.median(out)
+
+
+def _depth(mesh: o3d.geometry.TriangleMesh, X_WO: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
+    scene = o3d.t.geometry.RaycastingScene()
+    m = o3d.geometry.TriangleMesh(mesh)
+    m.transform(X_WO)
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
+    tensor: Any = o3d.core.Tensor
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        tensor(K), tensor(np.linalg.inv(X_WC)), 640, 480
+    )
+    hit = scene.cast_rays(rays)["t_hit"].numpy()
+    dirs = rays.numpy()[..., 3:]
+    z_C = dirs @ X_WC[:3, 2]
+    depth = np.where(np.isfinite(hit), hit * z_C, 0.0)
+    return depth.astype(np.float32)
+
+
+def timing_figures() -> dict[str, Any]:
+    """update_ms and predict_ms on a 20 cm cube."""
+    mesh = o3d.geometry.TriangleMesh.create_box(0.2, 0.2, 0.2)
+    mesh.translate([-0.1, -0.1, -0.1])
+    pts_O = np.asarray(mesh.sample_points_uniformly(60000).points)
+    X_WO = make_pose(rot_z(0.3), [0.5, 0.0, 0.1])
+    cmap = ConfidenceMap.from_cloud(transform_points(X_WO, pts_O), None, X_WO)
+    X_WC = look_at([0.05, 0.1, 0.35], [0.5, 0.0, 0.1])
+    depth = _depth(mesh, X_WO, X_WC)
+    cmap.update(depth, K, X_WC, X_WO)
+    update_ms = _median_ms(lambda: cmap.update(depth, K, X_WC, X_WO), 30)
+    disp = DisplayModel.in_front_of_camera(X_WC, K)
+    fresh = cmap.copy()
+    fresh.confidence[:] = 0.0
+    cand = make_pose(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]).T, [0.0, -0.05, 0.0])[
+        None
+    ]
+    fresh.predict_gain(cand, disp)
+    predict_ms = _median_ms(lambda: fresh.predict_gain(cand, disp), 10)
+    return {"voxels": int(cmap.n_voxels), "update_ms": update_ms, "predict_ms": predict_ms}
+
+
+def loop_figures(name: str, source: str, out: Path, seed: int) -> dict[str, Any]:
+    """Coverage reached for one object by the scan loop (pair + regrasps)."""
+    res = run_sim(SimRunConfig(objects=(source,), seed=seed), out / name)
+    scanned = [r for r in res.reports if r.outcome == "scanned"]
+    if not scanned:
+        reason = res.reports[0].reason if res.reports else "no report"
+        return {"outcome": "failed", "reason": reason}
+    r = scanned[0]
+    return {
+        "outcome": "scanned",
+        "observed_after_pair": r.extra.get("observed_after_pair"),
+        "observed_final": r.extra.get("observed_final"),
+        "grasps_used": r.extra.get("display_grasps"),
+        "regrasp_predicted_gain": r.extra.get("regrasp_predicted_gain", []),
+        "dataset": str(r.dataset_dir),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--objects", type=Path, default=None)
+    ap.add_argument("--json", type=Path, default=Path("bench/results/coverage.json"))
+    ap.add_argument("--out", type=Path, default=Path("bench/results/coverage_scans"))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-loop", action="store_true")
+    args = ap.parse_args(argv)
+    timing = timing_figures()
+    print(timing, flush=True)
+    rows: list[dict[str, Any]] = []
+    if not args.no_loop:
+        for name, source in object_sources(args.objects):
+            row = {"object": name, **loop_figures(name, source, args.out, args.seed)}
+            rows.append(row)
+            print(row, flush=True)
+    done = [r for r in rows if r.get("outcome") == "scanned"]
+    total = {
+        "object": "TOTAL",
+        "reached_0.95": sum(1 for r in done if (r["observed_final"] or 0) >= 0.95),
+        "max_grasps": max((r["grasps_used"] for r in done), default=0),
+        "mean_grasps": float(np.mean([r["grasps_used"] for r in done])) if done else float("nan"),
+    }
+    results = {
+        **timing,
+        "objects": rows,
+        "total": total,
+        "targets": {
+            "update_ms": 10,
+            "predict_ms": 20,
+            "observed_final": 0.95,
+            "max_grasps": 3,
+            "mean_grasps": 2.3,
+        },
+    }
+    write_results(args.json, "bench.coverage", results, [{"object": "timing", **timing}, *rows, total])
+
+
+if __name__ == "__main__":
+    main()
