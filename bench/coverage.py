@@ -24,6 +24,7 @@ import numpy as np
 import open3d as o3d
 
 from bench.objects import object_sources
+from bench.plots import plot_confidence_maps
 from bench.report import write_results
 from robot.coverage import ConfidenceMap
 from robot.coverage_predict import DisplayModel
@@ -88,7 +89,17 @@ def loop_figures(name: str, source: str, out: Path, seed: int) -> dict[str, Any]
         reason = res.reports[0].reason if res.reports else "no report"
         return {"outcome": "failed", "reason": reason}
     r = scanned[0]
+    picture = None
+    if r.dataset_dir is not None and (r.dataset_dir / "coverage_after_pair.npz").is_file():
+        picture = plot_confidence_maps(
+            [
+                ("after the pair", r.dataset_dir / "coverage_after_pair.npz"),
+                ("final", r.dataset_dir / "coverage.npz"),
+            ],
+            out / f"coverage_{name}.png",
+        )
     return {
+        "picture": str(picture) if picture else None,
         "outcome": "scanned",
         "observed_after_pair": r.extra.get("observed_after_pair"),
         "observed_final": r.extra.get("observed_final"),

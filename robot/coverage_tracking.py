@@ -191,8 +191,8 @@ class CoverageTracker:
             },
         }
 
-    def save(self, folder: Path) -> Path:
-        """Write the map (positions, normals, confidences) as coverage.npz in ``folder``."""
-        path = folder / "coverage.npz"
+    def save(self, folder: Path, filename: str = "coverage.npz") -> Path:
+        """Write the map (positions, normals, confidences) as ``filename`` in ``folder``."""
+        path = folder / filename
         self.map.save(path)
         return path

@@ -204,6 +204,7 @@ class ScanProcedure:
                 name, 1, X_WG_second, X_WO, cloud1, writer, flipped=self.config.place_flipped
             )
             st.tracker.observed_after_pair = st.tracker.observed
+            st.tracker.save(writer.stage, "coverage_after_pair.npz")
             self._regrasps(name, writer, cloud1, X_WO_before, X_WO)
             writer.meta.extra["coverage"] = st.tracker.summary()
             st.tracker.save(writer.stage)
