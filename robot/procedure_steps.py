@@ -105,6 +105,17 @@ class Steps:
         if not res.completed:
             raise GraspError("motion aborted (emergency stop)")
 
+    def _check_held(self, during: str) -> None:
+        """Raise when the gripper closed to empty: the object fell ``during`` a motion."""
+        if self.held is not None and not self.cell.gripper_state().holding:
+            self.sink(
+                GraspOutcome(
+                    self.name, self.cell.time_s(), "transfer", False, f"object dropped during {during}"
+                )
+            )
+            self.held = None
+            raise GraspError(f"the object was dropped during {during}")
+
     def _sync(self) -> None:
         self.planner.sync(self.world.qpos())
 
@@ -303,6 +314,7 @@ class Steps:
             above, _lifted(X_WG_place, cfg.place_drop_m), self.cell.joint_positions(), self.held, allowed
         )
         self._run(self.planner.to_q(self.cell.joint_positions(), q_above, self.held))
+        self._check_held("the transfer")
         self._run(down)
         self.cell.gripper_open()
         self.held = None
@@ -444,6 +456,7 @@ class Steps:
             self.planner.ik(X_disp, self.cell.joint_positions(), self.held, free_axis="x")
         )
         self._run(self.planner.to_q(self.cell.joint_positions(), q_disp, self.held))
+        self._check_held("the move to the display pose")
         sweep = self.planner.sweep(self.cell.joint_positions(), self.held)
         self.set_phase(name, "display", k)
 
