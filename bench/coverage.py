@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import time
@@ -81,32 +82,34 @@ def timing_figures() -> dict[str, Any]:
     return {"voxels": int(cmap.n_voxels), "update_ms": update_ms, "predict_ms": predict_ms}
 
 
-def loop_figures(name: str, source: str, out: Path, seed: int) -> dict[str, Any]:
-    """Coverage reached for one object by the scan loop (pair + regrasps)."""
-    res = run_sim(SimRunConfig(objects=(source,), seed=seed), out / name)
-    scanned = [r for r in res.reports if r.outcome == "scanned"]
-    if not scanned:
-        reason = res.reports[0].reason if res.reports else "no report"
-        return {"outcome": "failed", "reason": reason}
-    r = scanned[0]
+def dataset_figures(name: str, dataset: Path, out: Path) -> dict[str, Any]:
+    """Coverage figures stored with a scan (meta.json ``extra.coverage``) and its picture."""
+    meta = json.loads((dataset / "meta.json").read_text(encoding="utf-8"))
+    cov = meta.get("extra", {}).get("coverage", {})
     picture = None
-    if r.dataset_dir is not None and (r.dataset_dir / "coverage_after_pair.npz").is_file():
+    if (dataset / "coverage_after_pair.npz").is_file() and (dataset / "coverage.npz").is_file():
         picture = plot_confidence_maps(
-            [
-                ("after the pair", r.dataset_dir / "coverage_after_pair.npz"),
-                ("final", r.dataset_dir / "coverage.npz"),
-            ],
+            [("after the pair", dataset / "coverage_after_pair.npz"), ("final", dataset / "coverage.npz")],
             out / f"coverage_{name}.png",
         )
     return {
-        "picture": str(picture) if picture else None,
         "outcome": "scanned",
-        "observed_after_pair": r.extra.get("observed_after_pair"),
-        "observed_final": r.extra.get("observed_final"),
-        "grasps_used": r.extra.get("display_grasps"),
-        "regrasp_predicted_gain": r.extra.get("regrasp_predicted_gain", []),
-        "dataset": str(r.dataset_dir),
+        "observed_after_pair": cov.get("observed_after_pair"),
+        "observed_final": cov.get("observed_final"),
+        "grasps_used": len(meta.get("grasps", [])),
+        "picture": str(picture) if picture else None,
+        "dataset": str(dataset),
     }
+
+
+def loop_figures(name: str, source: str, out: Path, seed: int) -> dict[str, Any]:
+    """Coverage reached for one object by the scan loop (pair + regrasps)."""
+    res = run_sim(SimRunConfig(objects=(source,), seed=seed), out / name)
+    done = [r.dataset_dir for r in res.reports if r.outcome == "scanned" and r.dataset_dir is not None]
+    if not done or done[0] is None:
+        reason = res.reports[0].reason if res.reports else "no report"
+        return {"outcome": "failed", "reason": reason}
+    return dataset_figures(name, done[0], out)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -116,11 +119,20 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=Path("bench/results/coverage_scans"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-loop", action="store_true")
+    ap.add_argument(
+        "--from-scans", type=Path, default=None, help="read a bench.grasping run's scans (its --out)"
+    )
     args = ap.parse_args(argv)
     timing = timing_figures()
     print(timing, flush=True)
     rows: list[dict[str, Any]] = []
-    if not args.no_loop:
+    if args.from_scans is not None:
+        for sub in sorted(p for p in args.from_scans.iterdir() if p.is_dir()):
+            metas = sorted(sub.glob("*/meta.json"))
+            found = dataset_figures(sub.name, metas[0].parent, args.out) if metas else {"outcome": "failed"}
+            rows.append({"object": sub.name, **found})
+            print(rows[-1], flush=True)
+    elif not args.no_loop:
         for name, source in object_sources(args.objects):
             row = {"object": name, **loop_figures(name, source, args.out, args.seed)}
             rows.append(row)
