@@ -14,6 +14,7 @@ Per object:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
 import time
@@ -30,6 +31,7 @@ from robot.events import Event, GraspOutcome, PhaseChanged
 from robot.grasping import GraspConfig, generate_candidates, select_grasp_pair
 from robot.grasping.selection import pair_costs, score_individual
 from robot.perception import observe_stage, support_points
+from robot.pointcloud import voxel_downsample
 from robot.sim.cell import SimCell
 from robot.sim.objects import prepare_object
 from robot.sim.scan_run import SimRunConfig, layout_of, run_sim
@@ -48,16 +50,20 @@ def planning_figures(source: str, cfg: GraspConfig, repeats: int = 5) -> dict[st
     finally:
         cell.close()
     obstacles = support_points(layout, "stage")
+    cloud = voxel_downsample(cloud, 0.006)  # as the loop plans on it (ProcedureConfig.grasp_voxel_m)
     plan, pair_ms = [], []
     n_eval = 0
     n_valid = 0
+    many = None
     for _ in range(repeats):
         t = time.perf_counter()
         cands = generate_candidates(cloud, cfg, obstacles=obstacles)
         select_grasp_pair(cloud, cfg, candidates=cands)
         plan.append((time.perf_counter() - t) * 1e3)
         n_eval = cands.n_generated
-        scored = score_individual(cands, cloud, cfg)
+        if many is None:  # the pair-selection figure needs >= 500 valid candidates: use every origin
+            many = generate_candidates(cloud, dataclasses.replace(cfg, num_origins=None), obstacles=obstacles)
+        scored = score_individual(many, cloud, cfg)
         index = scored.order()[:500]
         n_valid = len(index)
         t = time.perf_counter()

@@ -34,7 +34,8 @@ square splat per voxel (through its position, normal to its normal, slightly lar
 than a voxel so neighbours overlap), built once per map; hit points therefore lie on
 the surface the voxels sample, within the hit radius of the voxels that produced them.
 Neighbours within the hit radius come from a dense cell -> voxel table (27 cells for
-r = one voxel).
+r = one voxel). Both live in :mod:`robot.voxel_raycast`; the initialisation from a
+cloud (voxelisation, bottom fill, normals) in :mod:`robot.coverage_init`.
 
 Everything is vectorised with numpy: there is no Python loop over rays, hits,
 pixels or voxels (only over the three gripper boxes, views and candidate chunks).
@@ -43,7 +44,6 @@ pixels or voxels (only over the three gripper boxes, views and candidate chunks)
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,18 +52,13 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
-from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from robot.coverage_predict import (
-    DisplayModel,
-    GraspPrediction,
-    display_cameras_M,
-    gripper_mask_from_geometry,
-    predict_gain,
-    project_box_polygon,
-)
+from robot.coverage_init import voxels_from_cloud
+from robot.coverage_predict import DisplayModel, GraspPrediction, display_cameras_M, predict_gain
 from robot.errors import InvalidInputError
+from robot.gripper_mask import gripper_mask_from_geometry, project_box_polygon
 from robot.transforms import invert, transform_points
+from robot.voxel_raycast import PixelRaySampler, SplatRaycaster, VoxelNeighbourIndex, unit_vectors
 
 __all__ = [
     "ConfidenceMap",
@@ -254,80 +249,6 @@ def object_pose_in_grasp(X_WG: ArrayLike, X_MG: ArrayLike) -> Mat4:
     return np.asarray(X_WG, dtype=np.float64) @ invert(X_MG)
 
 
-def _unit(v: F64, axis: int = -1) -> F64:
-    n = np.linalg.norm(v, axis=axis, keepdims=True)
-    return np.asarray(v / np.where(n > 1e-12, n, 1.0), dtype=np.float64)
-
-
-def _pixel_rays_C(
-    K: F64, image_size: tuple[int, int], stride: int, offset: tuple[int, int]
-) -> tuple[NDArray[np.int64], NDArray[np.int64], F64]:
-    """Strided pixel centres (u = column, v = row; integer coordinates are pixel centres)
-    and unit ray directions in C, shape (len(v), len(u), 3)."""
-    H, W = image_size
-    us = np.arange(offset[0], W, stride, dtype=np.int64)
-    vs = np.arange(offset[1], H, stride, dtype=np.int64)
-    x = (us - K[0, 2]) / K[0, 0]
-    y = (vs - K[1, 2]) / K[1, 1]
-    d = np.empty((len(vs), len(us), 3))
-    d[..., 0] = x[None, :] - (K[0, 1] / K[0, 0]) * y[:, None]  # skew, usually 0
-    d[..., 1] = y[:, None]
-    d[..., 2] = 1.0
-    return us, vs, _unit(d)
-
-
-@functools.lru_cache(maxsize=32)
-def _phase_order(stride: int) -> NDArray[np.int64]:
-    """A fixed scrambled order of the stride^2 sub-pixel phases (consecutive frames far apart)."""
-    return np.random.default_rng(stride).permutation(stride * stride)
-
-
-def _splat_mesh(
-    positions_V: F64, normals_V: F64, half_m: float
-) -> tuple[NDArray[np.float32], NDArray[np.uint32]]:
-    """Two triangles per voxel: a square of half-size ``half_m`` through the voxel's
-    position, perpendicular to its normal (frame V, m)."""
-    n = normals_V
-    a = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
-    t1 = _unit(np.cross(n, a))
-    t2 = np.cross(n, t1)
-    corners = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * half_m
-    v = (
-        positions_V[:, None, :]
-        + corners[None, :, 0:1] * t1[:, None, :]
-        + corners[None, :, 1:2] * t2[:, None, :]
-    )
-    base = np.arange(len(n), dtype=np.uint32)[:, None] * 4
-    tris = np.concatenate([base + np.array([0, 1, 2], np.uint32), base + np.array([0, 2, 3], np.uint32)])
-    return v.reshape(-1, 3).astype(np.float32), tris.astype(np.uint32)
-
-
-class _Raycaster:
-    """Open3D RaycastingScene over the voxel splats (frame V)."""
-
-    def __init__(self, positions_V: F64, normals_V: F64, half_m: float) -> None:
-        import open3d as o3d
-
-        self._o3d = o3d
-        self._verts, self._tris = _splat_mesh(positions_V, normals_V, half_m)  # kept alive
-        self.n_triangles = len(self._tris)
-        self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(
-            o3d.core.Tensor.from_numpy(self._verts), o3d.core.Tensor.from_numpy(self._tris)
-        )
-
-    def cast(self, origins_V: F64, dirs_V: F64) -> NDArray[np.float32]:
-        """Distance along each unit ray to the first splat (inf on a miss)."""
-        n = len(dirs_V)
-        if n == 0:
-            return np.zeros(0, dtype=np.float32)
-        rays = np.empty((n, 6), dtype=np.float32)
-        rays[:, :3] = origins_V
-        rays[:, 3:] = dirs_V
-        out = self.scene.cast_rays(self._o3d.core.Tensor.from_numpy(rays))
-        return np.asarray(out["t_hit"].numpy())
-
-
 # ----------------------------------------------------------------------------- the map
 
 
@@ -363,7 +284,7 @@ class ConfidenceMap:
         s = self.config.voxel_size_m
         self.positions_V = transform_points(self.X_VM, self.positions_M)
         self.ijk = np.floor(self.positions_V / s).astype(np.int64)
-        self.normals_M = _unit(np.asarray(normals_M, dtype=np.float64).reshape(n, 3))
+        self.normals_M = unit_vectors(np.asarray(normals_M, dtype=np.float64).reshape(n, 3))
         self.normals_V = self.normals_M @ self.X_VM[:3, :3].T
         self.confidence = (
             np.zeros(n)
@@ -371,10 +292,11 @@ class ConfidenceMap:
             else np.clip(np.asarray(confidence, dtype=np.float64), 0, 1).copy()
         )
         self.is_bottom = np.zeros(n, bool) if is_bottom is None else np.asarray(is_bottom, dtype=bool).copy()
-        self._raycaster: _Raycaster | None = None
-        self._ray_cache: dict[tuple[Any, ...], tuple[Any, Any, F64]] = {}
-        self._n_frames = 0
-        self._build_lookup()
+        self._raycaster: SplatRaycaster | None = None
+        self._rays = PixelRaySampler()
+        self._index = VoxelNeighbourIndex(
+            self.ijk, self.positions_V, self.normals_V, s, self.config.hit_radius, _DENSE_GRID_MAX_CELLS
+        )
 
     # ------------------------------------------------------------------ construction
 
@@ -398,83 +320,20 @@ class ConfidenceMap:
         Confidences start at 0.
         """
         cfg = config or CoverageConfig()
-        s = cfg.voxel_size_m
-        p = np.asarray(points_W, dtype=np.float64).reshape(-1, 3)
-        finite = np.all(np.isfinite(p), axis=1)
-        p = p[finite]
-        if len(p) == 0:
-            raise InvalidInputError("from_cloud needs at least one finite point")
-        pad = int(np.ceil(cfg.hit_radius / s)) + 2
-        origin_W = np.floor(p.min(axis=0) / s) * s - pad * s
-        X_WV0 = np.eye(4)
-        X_WV0[:3, 3] = origin_W
-        cell = np.floor((p - origin_W) / s).astype(np.int64)
-        ijk, inverse, counts = np.unique(cell, axis=0, return_inverse=True, return_counts=True)
-        inverse = inverse.reshape(-1)
-        pos = np.zeros((len(ijk), 3))
-        np.add.at(pos, inverse, p - origin_W)
-        pos /= counts[:, None]
-        pos = np.clip(pos, (ijk + 1e-6) * s, (ijk + 1 - 1e-6) * s)  # stay inside the cell despite rounding
-
-        given: F64 | None = None
-        if normals_W is not None:
-            given = np.zeros((len(ijk), 3))
-            np.add.at(given, inverse, np.asarray(normals_W, dtype=np.float64).reshape(-1, 3)[finite])
-
-        is_bottom = np.zeros(len(ijk), bool)
-        if cfg.fill_bottom:
-            extra = _bottom_positions(ijk, pos, cfg)
-            if len(extra):
-                pos = np.concatenate([pos, extra])
-                is_bottom = np.concatenate([is_bottom, np.ones(len(extra), bool)])
-                if given is not None:
-                    given = np.concatenate([given, np.zeros((len(extra), 3))])
-
-        normals_V = _pca_normals(pos, cfg.normal_neighbours)  # V has the axes of W
-        if given is not None:
-            ok = np.linalg.norm(given, axis=1) > 1e-9
-            normals_V[ok] = _unit(given[ok])
-        normals_V[is_bottom] = np.array([0.0, 0.0, -1.0])
-        R_MW = np.asarray(X_WO0, dtype=np.float64)[:3, :3].T
-        X_MV = invert(X_WO0) @ X_WV0
-        return cls(transform_points(X_MV, pos), normals_V @ R_MW.T, X_WO0, X_WV0, cfg, None, is_bottom)
-
-    def _build_lookup(self) -> None:
-        """Index from grid cell to voxel id: a dense table, or sorted keys for huge grids."""
-        s = self.config.voxel_size_m
-        self._r = self.config.hit_radius
-        m = self._m = int(np.ceil(self._r / s))
-        self._lo = self.ijk.min(axis=0) - m - 1
-        self._dims = self.ijk.max(axis=0) - self._lo + m + 2
-        self._strides = np.array([self._dims[1] * self._dims[2], self._dims[2], 1], dtype=np.int64)
-        lin = (self.ijk - self._lo) @ self._strides
-        if len(np.unique(lin)) != len(lin):
-            raise InvalidInputError("two voxels of the map lie in the same grid cell")
-        self._dense: NDArray[np.int32] | None = None
-        if int(np.prod(self._dims)) <= _DENSE_GRID_MAX_CELLS:
-            self._dense = np.full(int(np.prod(self._dims)), -1, dtype=np.int32)
-            self._dense[lin] = np.arange(len(lin), dtype=np.int32)
-        order = np.argsort(lin)
-        self._sorted_lin, self._sorted_id = lin[order], order.astype(np.int64)
-        self._pos_T = np.ascontiguousarray(self.positions_V.T / s)
-        self._nrm_T = np.ascontiguousarray(self.normals_V.T)
-        g = np.arange(-m, m + 1)
-        off = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
-        self._off_lin = off @ self._strides  # neighbour cells that can hold a voxel within r
-
-    def _lookup_lin(self, lin: NDArray[np.int64]) -> NDArray[np.signedinteger[Any]]:
-        """Voxel id at each linear cell index, -1 where the cell is empty."""
-        if self._dense is not None:
-            return self._dense[lin]
-        pos = np.clip(np.searchsorted(self._sorted_lin, lin), 0, len(self._sorted_lin) - 1)
-        return np.where(self._sorted_lin[pos] == lin, self._sorted_id[pos], -1)
+        positions_M, normals_M, X_WV0, is_bottom = voxels_from_cloud(points_W, normals_W, X_WO0, cfg)
+        return cls(positions_M, normals_M, X_WO0, X_WV0, cfg, None, is_bottom)
 
     @property
-    def raycaster(self) -> _Raycaster:
+    def _dense(self) -> NDArray[np.int32] | None:
+        """The dense cell -> voxel table of the neighbour index (None when it uses sorted keys)."""
+        return self._index.dense
+
+    @property
+    def raycaster(self) -> SplatRaycaster:
         """The ray-casting scene over the voxel splats (built on first use, a few ms)."""
         if self._raycaster is None:
             half = self.config.splat_half_size_voxels * self.config.voxel_size_m
-            self._raycaster = _Raycaster(self.positions_V, self.normals_V, half)
+            self._raycaster = SplatRaycaster(self.positions_V, self.normals_V, half)
         return self._raycaster
 
     # ------------------------------------------------------------------ properties
@@ -544,60 +403,7 @@ class ConfidenceMap:
         X_VC = self.X_VM @ camera_in_map(X_WC, X_WO)
         R_VC, c_V = X_VC[:3, :3], X_VC[:3, 3]
 
-        # Region of interest: the image box of the map's bounding box (other rays miss).
-        s = cfg.voxel_size_m
-        half = cfg.splat_half_size_voxels * s
-        lo_V, hi_V = self.positions_V.min(axis=0) - half, self.positions_V.max(axis=0) + half
-        sel = (np.arange(8)[:, None] >> np.arange(3)[None, :]) & 1
-        corners_C = (np.where(sel == 1, hi_V, lo_V) - c_V) @ R_VC  # rows: R_CV @ (p - c)
-        z = corners_C[:, 2]
-        stride = cfg.pixel_stride
-        if stride is None:
-            zfar = float(max(z.max(), 1e-3))
-            stride = max(1, int(cfg.ray_spacing_voxels * s * min(Kf[0, 0], Kf[1, 1]) / zfar))
-        stride = int(stride)
-        if cfg.cycle_stride_phase and stride > 1:
-            perm = _phase_order(stride)
-            phase = int(perm[self._n_frames % len(perm)])
-            offset = (phase % stride, phase // stride)
-        else:
-            offset = (stride // 2, stride // 2)
-        self._n_frames += 1
-        key = (Kf.tobytes(), H, W, stride, offset)
-        if key not in self._ray_cache:
-            if len(self._ray_cache) > 64:
-                self._ray_cache.clear()
-            self._ray_cache[key] = _pixel_rays_C(Kf, (H, W), stride, offset)
-        us, vs, dirs_C = self._ray_cache[key]
-        if np.all(z > 1e-3):
-            uvw = corners_C @ Kf.T
-            uv = uvw[:, :2] / uvw[:, 2:3]
-            u0, u1 = np.searchsorted(us, [uv[:, 0].min() - 1, uv[:, 0].max() + 1])
-            v0, v1 = np.searchsorted(vs, [uv[:, 1].min() - 1, uv[:, 1].max() + 1])
-        elif np.all(z <= 1e-3):
-            u0 = u1 = v0 = v1 = 0
-        else:
-            u0, u1, v0, v1 = 0, len(us), 0, len(vs)
-        d_C = dirs_C[v0:v1, u0:u1].reshape(-1, 3)
-        pix_u = np.broadcast_to(us[None, u0:u1], (v1 - v0, u1 - u0)).reshape(-1)
-        pix_v = np.broadcast_to(vs[v0:v1, None], (v1 - v0, u1 - u0)).reshape(-1)
-        # Keep only rays near the map's silhouette: mark each voxel's strided pixel and grow
-        # the marks by the image size of a splat (+1 for rounding).
-        z_near = float(((self.positions_V - c_V) @ R_VC[:, 2]).min())
-        rad = int(np.ceil(1.5 * half * max(Kf[0, 0], Kf[1, 1]) / (max(z_near, 1e-3) * stride))) + 1
-        if np.all(z > 1e-3) and len(d_C) and rad <= 64:
-            uvw = ((self.positions_V - c_V) @ R_VC) @ Kf.T
-            iu = np.rint((uvw[:, 0] / uvw[:, 2] - us[u0]) / stride).astype(np.int64)
-            iv = np.rint((uvw[:, 1] / uvw[:, 2] - vs[v0]) / stride).astype(np.int64)
-            occ = np.zeros((v1 - v0, u1 - u0), dtype=bool)
-            inside = (iu >= 0) & (iu < u1 - u0) & (iv >= 0) & (iv < v1 - v0)
-            occ[iv[inside], iu[inside]] = True
-            occ = ndimage.binary_dilation(occ, structure=np.ones((2 * rad + 1, 2 * rad + 1), bool))
-            keep = occ.reshape(-1)
-            d_C, pix_u, pix_v = d_C[keep], pix_u[keep], pix_v[keep]
-        if gripper_mask is not None and len(d_C):
-            free = np.asarray(gripper_mask)[pix_v, pix_u] == 0
-            d_C, pix_u, pix_v = d_C[free], pix_u[free], pix_v[free]
+        d_C, pix_u, pix_v, stride = self._rays.sample(self.positions_V, X_VC, Kf, (H, W), cfg, gripper_mask)
         n_rays = len(d_C)
 
         gained = np.zeros(self.n_voxels)
@@ -617,7 +423,7 @@ class ConfidenceMap:
             t, d_V = t[hit], d_V[hit]
             n_hits = len(t)
             if n_hits:
-                ids, w = self._hit_weights(c_V + t[:, None] * d_V, d_V)
+                ids, w = self._index.hit_weights(c_V + t[:, None] * d_V, d_V)
                 np.maximum.at(gained, ids, w)
 
         new = np.minimum(self.confidence + gained, 1.0)  # weights >= 0: never decreases
@@ -632,26 +438,6 @@ class ConfidenceMap:
             observed_after=self.observed_fraction(),
             pixel_stride=stride,
         )
-
-    def _hit_weights(self, p_V: F64, d_V: F64) -> tuple[NDArray[np.int64], F64]:
-        """Alg. 1 lines 10-15 for all hits at once: (voxel id, weight > 0) pairs for every
-        voxel within the hit radius of a hit point ``p_V`` (n, 3) seen along ``d_V`` (n, 3)."""
-        s = self.config.voxel_size_m
-        f = p_V / s  # voxel units
-        cell = np.clip(np.floor(f).astype(np.int64) - self._lo, self._m, self._dims - 1 - self._m)
-        lin = (cell @ self._strides)[:, None] + self._off_lin[None, :]  # (n, 27) candidate cells
-        ids = self._lookup_lin(lin).ravel()
-        flat = np.flatnonzero(ids >= 0)
-        vid, hit_idx = ids[flat], flat // lin.shape[1]
-        P, Nv = self._pos_T, self._nrm_T  # (3, N) contiguous rows: fast 1-D gathers
-        dx = P[0][vid] - f[hit_idx, 0]
-        dy = P[1][vid] - f[hit_idx, 1]
-        dz = P[2][vid] - f[hit_idx, 2]
-        near = np.flatnonzero(dx * dx + dy * dy + dz * dz <= (self._r / s) ** 2)
-        vid, hit_idx = vid[near], hit_idx[near]
-        w = -(Nv[0][vid] * d_V[hit_idx, 0] + Nv[1][vid] * d_V[hit_idx, 1] + Nv[2][vid] * d_V[hit_idx, 2])
-        keep = w > 0
-        return vid[keep], w[keep]
 
     # ------------------------------------------------------------------ eq. 4.17 and queries
 
@@ -747,60 +533,3 @@ class ConfidenceMap:
             return cls(
                 z["positions_M"], z["normals_M"], z["X_WO0"], z["X_WV0"], cfg, z["confidence"], z["is_bottom"]
             )
-
-
-# ----------------------------------------------------------------------------- init helpers
-
-
-def _bottom_positions(ijk: NDArray[np.int64], pos_V: F64, cfg: CoverageConfig) -> F64:
-    """Bottom-fill voxel positions (V, m): the empty cells of the lowest voxel layer inside
-    the shape traced by the voxels within ``bottom_band`` of the lowest one, at its height."""
-    s = cfg.voxel_size_m
-    z0 = float(pos_V[:, 2].min())
-    k0 = int(np.floor(z0 / s))
-    ij = np.unique(ijk[pos_V[:, 2] <= z0 + cfg.bottom_band][:, :2], axis=0)
-    lo = ij.min(axis=0)
-    dims = ij.max(axis=0) - lo + 1
-    inside: NDArray[np.bool_] | None = None
-    if cfg.bottom_fill_mode == "hull" and len(ij) >= 3:
-        try:
-            eq = ConvexHull(ij.astype(np.float64)).equations  # a*i + b*j + c <= 0 inside
-            gi, gj = np.meshgrid(np.arange(dims[0]) + lo[0], np.arange(dims[1]) + lo[1], indexing="ij")
-            pts = np.stack([gi.ravel(), gj.ravel()], axis=1).astype(np.float64)
-            inside = np.all(pts @ eq[:, :2].T + eq[:, 2] <= 1e-6, axis=1).reshape(tuple(dims))
-        except QhullError:  # collinear outline: fall back to the outline fill
-            inside = None
-    if inside is None:
-        occ = np.zeros(tuple(int(d) + 2 for d in dims), dtype=bool)
-        occ[ij[:, 0] - lo[0] + 1, ij[:, 1] - lo[1] + 1] = True
-        occ |= ndimage.binary_closing(occ, structure=np.ones((3, 3), bool))
-        inside = ndimage.binary_fill_holes(occ)[1:-1, 1:-1]
-    cells = np.argwhere(inside) + lo
-    taken = ijk[ijk[:, 2] == k0][:, :2]
-    if len(taken) and len(cells):
-        span = int(max(cells[:, 1].max(), taken[:, 1].max()) - min(cells[:, 1].min(), taken[:, 1].min()) + 1)
-        off = int(min(cells[:, 1].min(), taken[:, 1].min()))
-        cells = cells[
-            ~np.isin(cells[:, 0] * span + cells[:, 1] - off, taken[:, 0] * span + taken[:, 1] - off)
-        ]
-    out = np.empty((len(cells), 3))
-    out[:, :2] = (cells + 0.5) * s
-    out[:, 2] = max(z0, k0 * s)
-    return out
-
-
-def _pca_normals(points: F64, k: int) -> F64:
-    """Local-PCA normals (smallest principal axis of k neighbours), oriented away from the centroid."""
-    n = len(points)
-    if n < 3:
-        return _unit(points - points.mean(axis=0) + 1e-12)
-    k = int(min(max(k, 3), n))
-    _, nb = cKDTree(points).query(points, k=k)
-    q = points[nb] - points[nb].mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", q, q)
-    _, vecs = np.linalg.eigh(cov)
-    normals = vecs[:, :, 0]
-    out = points - points.mean(axis=0)
-    flip = np.einsum("ij,ij->i", normals, out) < 0
-    normals[flip] *= -1
-    return _unit(normals)

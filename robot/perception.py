@@ -142,7 +142,7 @@ def observe_bin(
     return euclidean_clusters(cloud, cfg.cluster_tolerance_m, cfg.min_cluster_points), cloud
 
 
-def support_points(layout: WorkspaceLayout, where: str, spacing_m: float = 0.008) -> np.ndarray:
+def support_points(layout: WorkspaceLayout, where: str, spacing_m: float = 0.015) -> np.ndarray:
     """Points (W, m) on the surfaces an object rests on, as grasp-planning obstacles.
 
     ``where`` is ``stage`` (the stage top, a little wider than it) or ``input``/``output`` (the

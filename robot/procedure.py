@@ -50,7 +50,7 @@ from robot.grasping import (
 from robot.grasping.config import DisplayMethod
 from robot.grasping.selection import score_individual, select_sequential_grasp, verticality
 from robot.perception import CloudConfig, WorkspaceLayout, observe_bin, observe_stage, support_points
-from robot.pointcloud import PointCloud
+from robot.pointcloud import PointCloud, voxel_downsample
 from robot.procedure_steps import GroundTruthHook, Steps
 from robot.transforms import invert
 from robot.world_model import WorldModel
@@ -90,6 +90,9 @@ class ProcedureConfig:
     """... or turned more than this."""
     place_flipped: bool = True
     """Place after the second display turned 180° about the vertical (Alg. 3)."""
+    grasp_voxel_m: float = 0.006
+    """Voxel size of the cloud grasp candidates are evaluated against (coarser than the observed
+    cloud, which the confidence map and registration use at full resolution)."""
     max_feasibility_checks: int = 250
     """Display-grasp candidates checked for feasibility, best first."""
     feasible_pool: int = 80
@@ -332,6 +335,7 @@ class ScanProcedure:
         st, cfg = self.steps, self.config
         st.set_phase(name, "plan_pair")
         t = time.perf_counter()
+        cloud = voxel_downsample(cloud, cfg.grasp_voxel_m)
         cands = generate_candidates(
             cloud, cfg.grasp, st.geometry, obstacles=support_points(self.layout, "stage")
         )
@@ -470,6 +474,7 @@ class ScanProcedure:
     ) -> tuple[CandidateSet, ScoredGrasps, list[int]]:
         """Candidates on ``cloud``, their Method 2 scores, and the feasible pool."""
         st, cfg = self.steps, self.config
+        cloud = voxel_downsample(cloud, cfg.grasp_voxel_m)
         cands = generate_candidates(
             cloud, cfg.grasp, st.geometry, obstacles=support_points(self.layout, "stage")
         )

@@ -24,7 +24,7 @@ from robot.events import CandidatesScored, EventSink, FrameCaptured, GraspOutcom
 from robot.grasping import ScoredGrasps, generate_candidates, select_stable_grasp
 from robot.gripper import WSG50
 from robot.perception import WorkspaceLayout, support_points
-from robot.pointcloud import PointCloud
+from robot.pointcloud import PointCloud, voxel_downsample
 from robot.registration import register, shift_grasp_if_moved
 from robot.transforms import invert, make_pose
 from robot.world_model import WorldModel
@@ -229,14 +229,12 @@ class Steps:
         self._sync()
         self.set_phase(name, f"grasp:{purpose}")
         q = self.cell.joint_positions()
-        q_pre = self._pre_q.get(_key(X_WG))
-        if q_pre is not None:
-            traj = self.planner.to_q(q, q_pre, None)
-        else:
-            traj, _ = self.planner.to_pose(q, _backed_off(X_WG, cfg.approach_m))
-        self._run(traj)
+        q_seed = self._pre_q.get(_key(X_WG), q)
         allowed = self._object_pairs()
-        self._run(self.planner.line(self.cell.joint_positions(), X_WG, allowed=allowed))
+        # plan the approach line before moving: a transit never ends where the line cannot be done
+        q_pre, approach = self._line_from(_backed_off(X_WG, cfg.approach_m), X_WG, q_seed, None, allowed)
+        self._run(self.planner.to_q(q, q_pre, None))
+        self._run(approach)
         state = self.cell.gripper_close(cfg.grasp_force_n)
         self.grasps_used += 1
         if not state.holding:
@@ -516,6 +514,7 @@ class Steps:
     def to_output_bin(self, name: str, cloud: PointCloud) -> None:
         """Stable grasp (4.5.1) from the stage, carry to the output bin, release."""
         self.set_phase(name, "to_output_bin")
+        cloud = voxel_downsample(cloud, self.config.grasp_voxel_m)
         cands = generate_candidates(
             cloud, self.config.grasp, self.geometry, obstacles=support_points(self.layout, "stage")
         )

@@ -29,12 +29,12 @@ exist; otherwise pass the motion the robot intended as ``X_prior`` (the nominal 
 Algorithm 3, identity after a plain place), which is tried first. ``ambiguous`` in the result
 flags a clearly different motion that fitted as well.
 
-open3d is imported lazily (it is slow to load); everything else is vectorised numpy/scipy.
+open3d is imported lazily (it is slow to load); everything else is vectorised numpy/scipy. The
+ICP, RANSAC and scoring internals live in :mod:`robot.registration_icp`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections.abc import Sequence
@@ -43,11 +43,33 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
 from robot.errors import InvalidInputError, ScancellError
-from robot.pointcloud import PointCloud, estimate_normals, voxel_downsample
+from robot.pointcloud import PointCloud
+from robot.registration_icp import (
+    MotionScore,
+    PreparedCloud,
+    apply_motion,
+    evaluate_motion,
+    icp_6dof,
+    icp_planar,
+    prepare_cloud,
+    project_planar,
+    ransac_motion,
+    translation,
+    turn_about,
+)
 from robot.transforms import invert
+
+__all__ = [
+    "RegistrationConfig",
+    "RegistrationError",
+    "RegistrationResult",
+    "motion_magnitude",
+    "project_planar",
+    "register",
+    "shift_grasp_if_moved",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -172,46 +194,7 @@ class RegistrationResult:
     """Per-candidate scores, for logs."""
 
 
-# --------------------------------------------------------------------------- small helpers
-
-
-def _rot_z(yaw: float) -> FloatArray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _turn_about(yaw: float, centre: FloatArray) -> FloatArray:
-    """4x4 rotation by ``yaw`` about the world-z line through ``centre``."""
-    X = np.eye(4)
-    X[:3, :3] = _rot_z(yaw)
-    X[:3, 3] = centre - X[:3, :3] @ centre
-    return X
-
-
-def _translation(p: FloatArray) -> FloatArray:
-    X = np.eye(4)
-    X[:3, 3] = p
-    return X
-
-
-def _apply(X: FloatArray, p: FloatArray) -> FloatArray:
-    return p @ X[:3, :3].T + X[:3, 3]
-
-
-def _yaw_of(R: FloatArray) -> float:
-    """Angle of the rotation about z closest (Frobenius) to ``R``."""
-    return math.atan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])
-
-
-def project_planar(X: ArrayLike, centre_W: ArrayLike) -> FloatArray:
-    """The motion closest to ``X`` that is a turn about world z plus a translation, keeping the image
-    of ``centre_W`` (use the object's centroid: the world origin is far from the object)."""
-    Xa = np.asarray(X, dtype=np.float64)
-    c = np.asarray(centre_W, dtype=np.float64)
-    out = np.eye(4)
-    out[:3, :3] = _rot_z(_yaw_of(Xa[:3, :3]))
-    out[:3, 3] = Xa[:3, :3] @ c + Xa[:3, 3] - out[:3, :3] @ c
-    return out
+# --------------------------------------------------------------------------- motion size
 
 
 def motion_magnitude(X: ArrayLike, point_W: ArrayLike | None = None) -> tuple[float, float]:
@@ -258,190 +241,6 @@ def shift_grasp_if_moved(
     return X_WG.copy(), False
 
 
-# --------------------------------------------------------------------------- preprocessing
-
-
-@dataclass
-class _Prepared:
-    points: FloatArray
-    normals: FloatArray
-    colors: FloatArray | None  # float RGB in [0, 1]
-    tree: cKDTree
-    o3d_cloud: Any = None  # open3d copy, made on first use
-
-
-def _prepare(cloud: PointCloud, voxel_m: float, normals: bool = True, normal_k: int = 16) -> _Prepared:
-    """Voxel-downsampled copy (``voxel_m`` 0: as is) with a KD-tree and, if asked, outward normals."""
-    c = voxel_downsample(cloud, voxel_m) if voxel_m > 0 else cloud
-    if normals and c.normals is None:
-        c = estimate_normals(c, k=normal_k, orient="centroid")
-    n = np.zeros_like(c.points) if c.normals is None else np.asarray(c.normals)
-    colors = None if c.colors is None else c.colors.astype(np.float64) / 255.0
-    return _Prepared(c.points, n, colors, cKDTree(c.points))
-
-
-def _o3d_cloud(p: _Prepared) -> Any:
-    """The open3d point cloud of ``p`` (cached)."""
-    if p.o3d_cloud is None:
-        import open3d as o3d
-
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p.points))
-        pc.normals = o3d.utility.Vector3dVector(p.normals)
-        if p.colors is not None:
-            pc.colors = o3d.utility.Vector3dVector(p.colors)
-        p.o3d_cloud = pc
-    return p.o3d_cloud
-
-
-# --------------------------------------------------------------------------- ICP
-
-
-def _icp_planar(
-    src: _Prepared, tgt: _Prepared, X: FloatArray, distances: Sequence[float], cfg: RegistrationConfig
-) -> FloatArray:
-    """4-DoF ICP (yaw about world z, x, y, z), point-to-plane or point-to-point, Huber-weighted."""
-    X = X.copy()
-    radius = float(np.sqrt(np.mean(np.sum((src.points - src.points.mean(axis=0)) ** 2, axis=1))))
-    for d in distances:
-        for _ in range(cfg.icp_max_iterations):
-            p = _apply(X, src.points)
-            dist, idx = tgt.tree.query(p, distance_upper_bound=d)
-            m = np.isfinite(dist)
-            if m.sum() < 6:
-                break
-            p, q = p[m], tgt.points[idx[m]]
-            c = p.mean(axis=0)
-            pc = p - c
-            if cfg.point_to_plane:
-                n = tgt.normals[idx[m]]
-                r = np.einsum("ij,ij->i", n, p - q)
-                J = np.column_stack([n[:, 1] * pc[:, 0] - n[:, 0] * pc[:, 1], n])
-                w = np.minimum(1.0, (d / 3.0) / np.maximum(np.abs(r), 1e-12))
-                H = (J * w[:, None]).T @ J
-                g = (J * w[:, None]).T @ r
-                H += np.eye(4) * (1e-9 + 1e-6 * np.trace(H))
-                delta = -np.linalg.solve(H, g)
-                dyaw, dt = float(delta[0]), delta[1:]
-            else:  # closed-form 2D Kabsch + mean z
-                qc = q - q.mean(axis=0)
-                sxx = np.sum(pc[:, 0] * qc[:, 0] + pc[:, 1] * qc[:, 1])
-                sxy = np.sum(pc[:, 0] * qc[:, 1] - pc[:, 1] * qc[:, 0])
-                dyaw = math.atan2(sxy, sxx)
-                dt = q.mean(axis=0) - c
-            step = _translation(dt) @ _turn_about(dyaw, c)
-            X = step @ X
-            if abs(dyaw) * radius + float(np.linalg.norm(dt)) < cfg.icp_tolerance_m:
-                break
-    return X
-
-
-def _icp_6dof(
-    src: _Prepared,
-    tgt: _Prepared,
-    X: FloatArray,
-    distances: Sequence[float],
-    cfg: RegistrationConfig,
-    colored: bool,
-) -> FloatArray:
-    """open3d ICP through ``distances`` (coloured ICP if asked)."""
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    s, t = _o3d_cloud(src), _o3d_cloud(tgt)
-    crit = reg.ICPConvergenceCriteria(
-        relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=cfg.icp_max_iterations
-    )
-    for d in distances:
-        if colored:
-            est_c = reg.TransformationEstimationForColoredICP(lambda_geometric=cfg.color_lambda_geometric)
-            with contextlib.suppress(RuntimeError):  # no correspondences within d: keep the estimate
-                X = np.asarray(reg.registration_colored_icp(s, t, d, X, est_c, crit).transformation)
-            continue
-        est: Any
-        if cfg.point_to_plane:
-            est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=d))
-        else:
-            est = reg.TransformationEstimationPointToPoint()
-        X = np.asarray(reg.registration_icp(s, t, d, X, est, crit).transformation)
-    return X.copy()
-
-
-# --------------------------------------------------------------------------- scoring
-
-
-@dataclass
-class _Score:
-    score: float
-    fitness: float
-    target_fitness: float
-    rmse: float
-    color_agreement: float | None
-
-
-def _evaluate(src: _Prepared, tgt: _Prepared, X: FloatArray, cfg: RegistrationConfig, color: bool) -> _Score:
-    """Fitness both ways, rmse and (colour) agreement of ``X``; higher ``score`` is better.
-
-    A point is matched when the other cloud has a point within ``fitness_distance_m`` whose normal
-    is within ``normal_tolerance_rad`` of its own (either sign): surfaces that merely cross, like a
-    sphere through a box, do not count. With colours the score counts matched points that agree
-    in colour minus those that disagree (a look-alike pose of a symmetric shape that puts
-    differently coloured faces together loses).
-    """
-    d, cos_tol = cfg.fitness_distance_m, math.cos(cfg.normal_tolerance_rad)
-    R = X[:3, :3]
-    ps = _apply(X, src.points)
-    ds, is_ = tgt.tree.query(ps, distance_upper_bound=d)
-    ms = np.isfinite(ds)
-    ms[ms] = np.abs(np.einsum("ij,ij->i", src.normals[ms] @ R.T, tgt.normals[is_[ms]])) > cos_tol
-    pt = _apply(invert(X), tgt.points)  # target in the source's frame: reuse the source tree
-    dt, it = src.tree.query(pt, distance_upper_bound=d)
-    mt = np.isfinite(dt)
-    mt[mt] = np.abs(np.einsum("ij,ij->i", src.normals[it[mt]] @ R.T, tgt.normals[mt])) > cos_tol
-    fs, ft = float(ms.mean()), float(mt.mean())
-    rmse = float(np.sqrt(np.mean(ds[ms] ** 2))) if ms.any() else math.inf
-    if not color or src.colors is None or tgt.colors is None:
-        return _Score(0.5 * (fs + ft), fs, ft, rmse, None)
-    tol = cfg.color_tolerance * math.sqrt(3.0)
-    agree_s = np.linalg.norm(src.colors[ms] - tgt.colors[is_[ms]], axis=1) < tol
-    agree_t = np.linalg.norm(tgt.colors[mt] - src.colors[it[mt]], axis=1) < tol
-    n_agree, n_match = int(agree_s.sum() + agree_t.sum()), int(ms.sum() + mt.sum())
-    good_s = (2 * int(agree_s.sum()) - int(ms.sum())) / len(ps)
-    good_t = (2 * int(agree_t.sum()) - int(mt.sum())) / len(pt)
-    agreement = n_agree / n_match if n_match else 0.0
-    return _Score(0.5 * (good_s + good_t), fs, ft, rmse, agreement)
-
-
-def _ransac(src: _Prepared, tgt: _Prepared, cfg: RegistrationConfig) -> FloatArray | None:
-    """FPFH + RANSAC global estimate (None when RANSAC finds nothing)."""
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    s, t = _o3d_cloud(src), _o3d_cloud(tgt)
-    param = o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.fpfh_radius_m, max_nn=cfg.fpfh_max_nn)
-    fpfh: Any = reg.compute_fpfh_feature  # its stub wants `indices`; omitted means every point
-    fs, ft = fpfh(s, param), fpfh(t, param)
-    if cfg.ransac_seed is not None:
-        o3d.utility.random.seed(cfg.ransac_seed)
-    res = reg.registration_ransac_based_on_feature_matching(
-        s,
-        t,
-        fs,
-        ft,
-        True,
-        cfg.ransac_distance_m,
-        reg.TransformationEstimationPointToPoint(False),
-        3,
-        [
-            reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-            reg.CorrespondenceCheckerBasedOnDistance(cfg.ransac_distance_m),
-        ],
-        reg.RANSACConvergenceCriteria(cfg.ransac_max_iterations, cfg.ransac_confidence),
-    )
-    if res.fitness <= 0:
-        return None
-    return np.asarray(res.transformation).copy()
-
-
 # --------------------------------------------------------------------------- register
 
 
@@ -454,7 +253,7 @@ def _check_cloud(cloud: PointCloud, name: str) -> None:
 
 def _distance_to(X: FloatArray, X_ref: FloatArray, centre: FloatArray) -> tuple[float, float]:
     """How far apart two motions put ``centre`` (m) and their relative rotation (rad)."""
-    return motion_magnitude(X @ invert(X_ref), _apply(X_ref, centre[None])[0])
+    return motion_magnitude(X @ invert(X_ref), apply_motion(X_ref, centre[None])[0])
 
 
 def _same_motion(X: FloatArray, Y: FloatArray, centre: FloatArray) -> bool:
@@ -486,8 +285,8 @@ def register(
     cfg = config or RegistrationConfig()
     _check_cloud(source, "source")
     _check_cloud(target, "target")
-    src = _prepare(source, cfg.voxel_size_m)
-    tgt = _prepare(target, cfg.voxel_size_m)
+    src = prepare_cloud(source, cfg.voxel_size_m)
+    tgt = prepare_cloud(target, cfg.voxel_size_m)
     if min(len(src.points), len(tgt.points)) < cfg.min_points:
         raise InvalidInputError(
             f"too few points to register: {len(src.points)} source, {len(tgt.points)} target "
@@ -501,13 +300,15 @@ def register(
     if X_ref.shape != (4, 4) or not np.allclose(X_ref[:3, :3].T @ X_ref[:3, :3], np.eye(3), atol=1e-6):
         raise InvalidInputError("X_prior must be a 4x4 rigid transform")
 
-    def refine(X0: FloatArray, sub: _Prepared, sub_t: _Prepared, distances: Sequence[float]) -> FloatArray:
+    def refine(
+        X0: FloatArray, sub: PreparedCloud, sub_t: PreparedCloud, distances: Sequence[float]
+    ) -> FloatArray:
         """Geometric ICP (coloured ICP runs only in the final refinement)."""
         if cfg.planar:
-            return _icp_planar(sub, sub_t, project_planar(X0, c_s), distances, cfg)
-        return _icp_6dof(sub, sub_t, X0, distances, cfg, False)
+            return icp_planar(sub, sub_t, project_planar(X0, c_s), distances, cfg)
+        return icp_6dof(sub, sub_t, X0, distances, cfg, False)
 
-    tried: list[tuple[str, FloatArray, _Score]] = []
+    tried: list[tuple[str, FloatArray, MotionScore]] = []
 
     coarse = cfg.icp_distances_m[:-1] or cfg.icp_distances_m
     merged: dict[str, list[str]] = {}
@@ -525,15 +326,15 @@ def register(
                 else:
                     merged.setdefault(twin, []).append(name)
             alive = nxt
-        tried.extend((name, X, _evaluate(src, tgt, X, cfg, color)) for name, X in alive)
+        tried.extend((name, X, evaluate_motion(src, tgt, X, cfg, color)) for name, X in alive)
 
-    def acceptable(s: _Score) -> bool:
+    def acceptable(s: MotionScore) -> bool:
         ok = max(s.fitness, s.target_fitness) >= cfg.min_fitness
         return ok and (s.color_agreement is None or s.color_agreement >= cfg.min_color_agreement)
 
-    chosen: tuple[str, FloatArray, _Score] | None = None
+    chosen: tuple[str, FloatArray, MotionScore] | None = None
     if X_prior is not None:
-        recentred = _translation(c_t - _apply(X_ref, c_s[None])[0]) @ X_ref
+        recentred = translation(c_t - apply_motion(X_ref, c_s[None])[0]) @ X_ref
         run([("prior", X_ref), ("prior-centred", recentred)])
         best = max(tried, key=lambda c: c[2].score)
         if acceptable(best[2]):
@@ -541,22 +342,22 @@ def register(
     ambiguous = False
     if chosen is None:
         cands = [("identity", np.eye(4))] if X_prior is None else []
-        base = _translation(c_t - c_s)
+        base = translation(c_t - c_s)
         for yaw in cfg.yaw_candidates_rad:
-            cands.append((f"yaw{round(math.degrees(yaw)) % 360}", _turn_about(yaw, c_t) @ base))
+            cands.append((f"yaw{round(math.degrees(yaw)) % 360}", turn_about(yaw, c_t) @ base))
         if cfg.ransac == "always":
-            X_r = _ransac(src, tgt, cfg)
+            X_r = ransac_motion(src, tgt, cfg)
             if X_r is not None:
                 cands.append(("ransac", X_r))
         run(cands)
         if cfg.ransac == "fallback" and not any(acceptable(c[2]) for c in tried):
-            X_r = _ransac(src, tgt, cfg)
+            X_r = ransac_motion(src, tgt, cfg)
             if X_r is not None:
                 run([("ransac", X_r)])
         top = max(c[2].score for c in tried)
         near = [c for c in tried if c[2].score >= top - cfg.tie_tolerance]
 
-        def away(c: tuple[str, FloatArray, _Score]) -> float:
+        def away(c: tuple[str, FloatArray, MotionScore]) -> float:
             dt, da = _distance_to(c[1], X_ref, c_s)
             return da + dt / 0.05  # 5 cm of translation weigh like 1 rad
 
@@ -571,18 +372,21 @@ def register(
 
     name, X, _ = chosen
     if cfg.refine_voxel_size_m != cfg.voxel_size_m:
-        src_f = _prepare(source, cfg.refine_voxel_size_m, normals=False)  # ICP uses target normals
-        tgt_f = _prepare(target, cfg.refine_voxel_size_m)
+        src_f = prepare_cloud(source, cfg.refine_voxel_size_m, normals=False)  # ICP uses target normals
+        tgt_f = prepare_cloud(target, cfg.refine_voxel_size_m)
     else:
         src_f, tgt_f = src, tgt
     fine = cfg.icp_distances_m[-2:]  # the finest level runs only here
     if cfg.planar or not colored:
         X = refine(X, src_f, tgt_f, fine)
-        s = _evaluate(src, tgt, X, cfg, color)
+        s = evaluate_motion(src, tgt, X, cfg, color)
     else:  # coloured ICP can be pulled off by mismatched faces at partial overlap: keep it if no worse
-        X_geo = _icp_6dof(src_f, tgt_f, X, fine, cfg, False)
-        X_col = _icp_6dof(src_f, tgt_f, X_geo, fine, cfg, True)
-        s_geo, s_col = _evaluate(src, tgt, X_geo, cfg, color), _evaluate(src, tgt, X_col, cfg, color)
+        X_geo = icp_6dof(src_f, tgt_f, X, fine, cfg, False)
+        X_col = icp_6dof(src_f, tgt_f, X_geo, fine, cfg, True)
+        s_geo, s_col = (
+            evaluate_motion(src, tgt, X_geo, cfg, color),
+            evaluate_motion(src, tgt, X_col, cfg, color),
+        )
         better = s_col.score >= s_geo.score - 1e-3 and s_col.rmse <= s_geo.rmse * 1.02
         X, s = (X_col, s_col) if better else (X_geo, s_geo)
         if not better:

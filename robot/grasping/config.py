@@ -33,8 +33,10 @@ class GraspConfig:
     # --- candidate sampling (4.1.1) ---
     origin_voxel_m: float = 0.02
     """Candidate origins are the points of the cloud voxel-downsampled at this size (public code: 2 cm)."""
-    num_origins: int | None = None
-    """Sample at most this many origins at random from the voxel cloud (None: use all of them)."""
+    num_origins: int | None = 60
+    """Sample at most this many origins at random from the voxel cloud (None: use all of them).
+    60 origins x 162 grid poses = 9,720 candidate poses, enough for every object tried and
+    within the planning-time budget on 2 cores."""
     seed: int = 0
     """Seed of the origin sampling, for reproducible plans."""
     y_offsets_m: tuple[float, ...] = (-0.02, 0.0, 0.02)

@@ -2,10 +2,11 @@
 
 All geometry stays in the mesh's own frame O, in metres: the ground truth compares
 against the mesh as given. :func:`prepare_object` writes a MuJoCo-ready visual (one
-OBJ with ``vt`` + one PNG), computes the mass and a convex decomposition (CoACD, run
-in a time-bounded child process), and caches both by content hash under a cache
-folder, written atomically. Texture helpers (UV unwrap, texel rasterisation, OBJ
-writer) are shared with :mod:`robot.sim.demo_objects`.
+OBJ with ``vt`` + one PNG), computes the mass and a convex decomposition, and caches
+both by content hash under a cache folder, written atomically. The decomposition is
+:mod:`recon.collision` (the single implementation; :func:`decompose` here applies the
+simulator's settings) and the texture helpers (UV unwrap, texel rasterisation, OBJ
+writer) are :mod:`recon.uv_bake`; both stay importable from here.
 """
 
 from __future__ import annotations

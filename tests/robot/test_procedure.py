@@ -28,13 +28,19 @@ def test_loop_scans_two_objects_into_the_output_bin(tmp_path: Path, monkeypatch:
         assert r.dataset_dir is not None
         ds = ScanDataset(r.dataset_dir)
         grasps = {rec.grasp_index for rec in ds.records}
-        assert grasps == {0, 1}, "frames of both displays"
-        assert len(ds.meta.grasps) == 2 and all("X_GO_estimate" in g for g in ds.meta.grasps)
+        assert {0, 1} <= grasps, "frames of both displays of the pair"
+        assert grasps == set(range(len(ds.meta.grasps))), "and of every regrasp"
+        assert 2 <= len(ds.meta.grasps) <= 4 and all("X_GO_estimate" in g for g in ds.meta.grasps)
         assert ds.has_ground_truth()
         assert r.extra["pair_abs_dot"] <= 0.3, "near-perpendicular display grasps"
-        # the more vertical grasp goes second (4.5.2)
-        X1, X2 = (np.asarray(g["X_WG"]) for g in ds.meta.grasps)
+        # the more vertical grasp of the pair goes second (4.5.2)
+        X1, X2 = (np.asarray(g["X_WG"]) for g in ds.meta.grasps[:2])
         assert -X2[2, 0] >= -X1[2, 0] - 1e-9
+        # the confidence map is stored with the scan; regrasps stop once eq. 4.17 holds or the budget is spent
+        cov = ds.meta.extra["coverage"]
+        assert (r.dataset_dir / "coverage.npz").is_file()
+        assert cov["observed_final"] >= cov["observed_after_pair"]
+        assert cov["observed_final"] >= 0.95 or len(ds.meta.grasps) == 4
     kinds = {e.kind for e in events}
     assert {
         "phase_changed",
