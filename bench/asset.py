@@ -1,0 +1,134 @@
+"""Simulatable assets: decomposition time and quality, identified inertia, validation in simulators.
+
+    python -m bench.asset --json bench/results/asset.json                 # the generated demo objects
+    python -m bench.asset --objects ../shared/objects --json bench/results/asset_ycb.json
+
+``--objects DIR``: one sub-folder per object holding a textured mesh in metres (OBJ, GLB,
+PLY, ...); its mass comes from ``--mass NAME=KG``, else a ``mass_kg.txt`` in the sub-folder,
+else ``--density``. The YCB masses of the three shared objects are built in (003_cracker_box
+0.411 kg, 005_tomato_soup_can 0.349 kg, 024_bowl 0.147 kg).
+
+Per object:
+- ``decomp_s``: CoACD wall time on a cold cache (target <= 20 s on this machine);
+- ``pieces``, ``hull_volume_ratio`` (sum of piece volumes / mesh volume), ``max_distance_mm``;
+- ``mass_error_pct``, ``com_error_mm``: inertia identified by the simulated robot (pick, wrist
+  excitation, log-Cholesky least squares) against the simulated truth (targets 2 % and 3 mm);
+  empty when the object cannot be picked by the scripted top grasp; ``inertia_error_pct`` is the
+  identified rotational inertia's relative error (weakly excited: not used by default);
+- ``valid_mujoco``, ``valid_pybullet``, ``valid_drake`` (None when Drake is not installed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from bench.report import write_results
+from recon.asset import AssetConfig, build_asset
+from recon.identification import identify_in_sim
+from robot.errors import ScancellError
+
+MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
+YCB_MASSES_KG = {"003_cracker_box": 0.411, "005_tomato_soup_can": 0.349, "024_bowl": 0.147}
+"""Published YCB object masses (Calli et al. 2015)."""
+
+
+def _objects(
+    folder: Path | None, tmp: Path, density: float, masses: dict[str, float]
+) -> list[tuple[str, Path, float | None, float | None]]:
+    """(name, mesh path, mass kg or None, density or None) per object."""
+    if folder is None:
+        from robot.sim.demo_objects import DEMO_OBJECTS, generate_demo_object
+
+        return [(n, generate_demo_object(n, tmp / "demo"), s.mass_kg, None) for n, s in DEMO_OBJECTS.items()]
+    out = []
+    for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
+        meshes = sorted(p for p in sub.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+        if not meshes:
+            continue
+        mass_file = sub / "mass_kg.txt"
+        mass = masses.get(sub.name) or (float(mass_file.read_text().strip()) if mass_file.is_file() else None)
+        out.append((sub.name, meshes[0], mass, None if mass is not None else density))
+    return out
+
+
+def bench_object(
+    name: str, mesh: Path, mass: float | None, density: float | None, out: Path, identify: bool
+) -> dict[str, Any]:
+    """Build, validate and (optionally) identify one object; one row of figures."""
+    cfg = AssetConfig(name=name, mass_kg=mass, density_kg_m3=density, cache_dir=out / "cache", bundle=False)
+    t = time.perf_counter()
+    res = build_asset(mesh, out / name, cfg)
+    rep = res.report
+    row: dict[str, Any] = {
+        "object": name,
+        "decomp_s": float(rep["timings_s"]["collision_s"]),
+        "method": rep["collision"]["method"],
+        "pieces": int(rep["collision"]["n_pieces"]),
+        "hull_volume_ratio": float(rep["collision"]["hull_volume_ratio"]),
+        "max_distance_mm": 1e3 * float(rep["collision"]["max_distance_m"]),
+        "mass_kg": float(rep["inertia"]["mesh"]["mass_kg"]),
+        "mass_error_pct": None,
+        "com_error_mm": None,
+        "valid_mujoco": rep["validation"]["valid_mujoco"],
+        "valid_pybullet": rep["validation"]["valid_pybullet"],
+        "valid_drake": rep["validation"]["valid_drake"],
+        "asset_wall_s": time.perf_counter() - t,
+    }
+    if identify:
+        try:
+            ident = identify_in_sim(str(mesh), mass_kg=row["mass_kg"])
+            row.update(
+                mass_error_pct=ident.mass_error_pct,
+                com_error_mm=ident.com_error_mm,
+                inertia_error_pct=ident.inertia_error_pct,
+                ident_wall_s=ident.wall_s,
+            )
+        except ScancellError as exc:  # e.g. too wide for the gripper
+            row["ident_error"] = f"{type(exc).__name__}: {exc}"
+    return row
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument(
+        "--objects", type=Path, default=None, help="one sub-folder per object (default: demo objects)"
+    )
+    ap.add_argument("--json", type=Path, default=Path("bench/results/asset.json"))
+    ap.add_argument("--density", type=float, default=500.0, help="kg/m^3 for objects without mass_kg.txt")
+    ap.add_argument("--mass", action="append", default=[], metavar="NAME=KG", help="mass of one object")
+    ap.add_argument("--no-identify", action="store_true", help="skip the identification in the simulator")
+    ap.add_argument("--keep", type=Path, default=None, help="keep the asset folders here")
+    args = ap.parse_args(argv)
+    masses = dict(YCB_MASSES_KG)
+    masses.update({k: float(v) for k, v in (m.split("=", 1) for m in args.mass)})
+    with tempfile.TemporaryDirectory(prefix="bench-asset-") as tmp:
+        out = args.keep or Path(tmp)
+        rows = [
+            bench_object(n, p, m, d, out, not args.no_identify)
+            for n, p, m, d in _objects(args.objects, Path(tmp), args.density, masses)
+        ]
+    targets = {"decomp_s": 20.0, "mass_error_pct": 2.0, "com_error_mm": 3.0}
+    summary = {
+        "all_valid_mujoco": all(r["valid_mujoco"] for r in rows),
+        "all_valid_pybullet": all(r["valid_pybullet"] for r in rows),
+        "all_valid_drake": None
+        if any(r["valid_drake"] is None for r in rows)
+        else all(r["valid_drake"] for r in rows),
+        "max_decomp_s": max(r["decomp_s"] for r in rows),
+    }
+    table = [
+        {k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items() if k != "ident_error"}
+        for r in rows
+    ]
+    write_results(args.json, "bench.asset", {"objects": rows, "summary": summary, "targets": targets}, table)
+
+
+if __name__ == "__main__":
+    main()
