@@ -200,6 +200,21 @@ def demo(
     typer.echo(f"frames: {result.n_frames}  sim: {result.sim_s:.1f} s  wall: {result.wall_s:.1f} s")
 
 
+def _register_commands() -> None:
+    """Commands that live in their own modules (server/commands/)."""
+    from server.commands.asset import register as register_asset
+
+    register_asset(app)
+    try:
+        from server.commands.recon import register as register_recon
+    except ImportError:  # pragma: no cover - recon commands not installed
+        return
+    register_recon(app)
+
+
+_register_commands()
+
+
 def main() -> None:  # pragma: no cover - console entry
     """Entry point used by ``python -m server.cli``."""
     sys.exit(app())
