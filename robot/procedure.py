@@ -84,6 +84,8 @@ class ProcedureConfig:
     """Tries per grasp (the next-best feasible grasp after a failure)."""
     max_bin_attempts: int = 3
     """Tries to pick one object from the bin."""
+    bin_top_band_m: float = 0.02
+    """Bin picks are planned on the points within this distance of a cluster's top."""
     moved_translation_m: float = 0.01
     """Re-registration: the second grasp follows the object when it moved more than this ..."""
     moved_rotation_rad: float = float(np.deg2rad(10.0))
@@ -101,6 +103,16 @@ class ProcedureConfig:
     """Uncertainty-based regrasps (Method 2.5) and the confidence map."""
     write_frames_to_events: bool = False
     """Attach images to FrameCaptured events (the console's live view)."""
+
+
+def centred_on_top(X_WG: NDArray[np.float64], top: PointCloud) -> NDArray[np.float64]:
+    """A top-down bin-pick grasp moved horizontally onto the centroid of the cluster's top band,
+    so the fingers close across the middle of the object, not on a chord (vertical grasps only)."""
+    if float(-X_WG[2, 0]) < 0.9 or len(top) == 0:
+        return X_WG
+    out = X_WG.copy()
+    out[:2, 3] = top.points[:, :2].mean(axis=0)
+    return out
 
 
 def approach_bucket(X_WG: NDArray[np.float64]) -> int:
@@ -296,16 +308,27 @@ class ScanProcedure:
             others = walls
         bad: list[NDArray[np.float64]] = []
         for attempt in range(cfg.max_bin_attempts):
+            # The bin camera sees the top and one side: the side would pull the flattened cloud's
+            # centre toward the camera, so candidates come from the top band only (4.5.1's
+            # flattening of it) and the whole cluster is an obstacle the fingers must clear.
+            top = cluster.select(cluster.points[:, 2] > cluster.points[:, 2].max() - cfg.bin_top_band_m)
             sel = select_bin_pick_grasp(
-                cluster, cfg.grasp, st.geometry, obstacles=others, feasible=st.feasible_pick(exclude=bad)
+                top,
+                cfg.grasp,
+                st.geometry,
+                obstacles=np.vstack([others, cluster.points]),
+                feasible=st.feasible_pick(exclude=bad),
             )
-            self.sink(GraspsChosen(name, self.cell.time_s(), "bin_pick", [sel.grasp.X_WG], [sel.grasp.cost]))
+            X_pick = centred_on_top(sel.grasp.X_WG, top)
+            if not np.allclose(X_pick, sel.grasp.X_WG) and not st.feasible_pick(exclude=bad)(X_pick):
+                X_pick = sel.grasp.X_WG
+            self.sink(GraspsChosen(name, self.cell.time_s(), "bin_pick", [X_pick], [sel.grasp.cost]))
             # the bin's walls hide the lower part of a cluster: objects are taken to rest on the floor
             bottom_z = self.layout.bin_floor_z_m
-            if st.pick(name, sel.grasp.X_WG, "bin_pick", lift_m=st.bin_lift_m()):
-                st.place_on_stage(name, sel.grasp.X_WG, bottom_z)
+            if st.pick(name, X_pick, "bin_pick", lift_m=st.bin_lift_m()):
+                st.place_on_stage(name, X_pick, bottom_z)
                 return
-            bad.append(sel.grasp.X_WG)
+            bad.extend([X_pick, sel.grasp.X_WG])
             st.retries += 1
             self.sink(
                 Failure(

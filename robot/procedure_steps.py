@@ -135,7 +135,7 @@ class Steps:
         return [(held.body, s) for s in (*SUPPORTS, *others)]
 
     # ------------------------------------------------------------------ motions
-    def escape(self, distance_m: float = 0.06) -> None:
+    def escape(self, distance_m: float = 0.10) -> None:
         """Back the gripper out along its -x without collision checks when the measured state
         grazes something (the way it came in is free)."""
         self._sync()
@@ -161,11 +161,8 @@ class Steps:
             self._sync()
             X = self.planner.fk(self.cell.joint_positions())
             with contextlib.suppress(PlanningError):
-                self._run(
-                    self.planner.line(
-                        self.cell.joint_positions(), _backed_off(X, 0.08), allowed=self._object_pairs()
-                    )
-                )
+                back = _backed_off(X, self.config.approach_m)
+                self._run(self.planner.line(self.cell.joint_positions(), back, check_collisions=False))
         self.held = None
 
     def _ik_ok(
@@ -524,8 +521,32 @@ class Steps:
         self.sink(GraspsChosen(name, self.cell.time_s(), "stable", [sel.grasp.X_WG], [sel.grasp.cost]))
         if not self.pick(name, sel.grasp.X_WG, "stable"):
             raise GraspError("could not pick the object for the output bin")
-        X = sel.grasp.X_WG.copy()
+        self.drop_into_output_bin(name, sel.grasp.X_WG, cloud)
+
+    def drop_into_output_bin(self, name: str, X_WG_pick: NDArray[np.float64], cloud: PointCloud) -> None:
+        """Carry the held object over the output bin and let go a little above the rim."""
+        cfg = self.config
+        X = X_WG_pick.copy()
         centre = cloud.points.mean(axis=0)
         X[:2, 3] += np.asarray(self.layout.output_bin_center_xy_m) - centre[:2]
-        X[2, 3] += self.layout.bin_floor_z_m + 0.04 - float(cloud.points[:, 2].min())
-        self.put_down(name, X)
+        rim_z = self.layout.bin_floor_z_m + float(self.layout.bin_inner_size_m[2])
+        X[2, 3] += rim_z - float(cloud.points[:, 2].min())  # the object's bottom at the rim ...
+        self._sync()
+        last: PlanningError | None = None
+        for clearance in (0.03, 0.07, 0.12):  # ... and this much above it
+            try:
+                traj, _ = self.planner.to_pose(self.cell.joint_positions(), _lifted(X, clearance), self.held)
+                break
+            except PlanningError as exc:
+                last = exc
+        else:
+            raise PlanningError(f"cannot reach over the output bin: {last}")
+        self._run(traj)
+        self._check_held("the transfer to the output bin")
+        self.cell.gripper_open()
+        self.held = None
+        self._sync()
+        X_now = self.planner.fk(self.cell.joint_positions())
+        self._run(
+            self.planner.line(self.cell.joint_positions(), _lifted(X_now, cfg.lift_m), check_collisions=False)
+        )
