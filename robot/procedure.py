@@ -293,11 +293,8 @@ class ScanProcedure:
         st, cfg = self.steps, self.config
         st.set_phase(name, "bin_pick")
         ext = np.ptp(cluster.points[:, :2], axis=0)
-        if float(ext.min()) > st.geometry.max_opening_m - 0.005:
-            raise GraspError(
-                f"object is {ext.min() * 1e3:.0f} mm across its narrowest side; the gripper opens "
-                f"{st.geometry.max_opening_m * 1e3:.0f} mm"
-            )
+        # wider than the stroke everywhere: only a rim or a handle can be grasped (bowls, mugs)
+        too_wide = float(ext.min()) > st.geometry.max_opening_m - 0.005
         walls = support_points(self.layout, "input")
         if len(bin_cloud):
             near = np.linalg.norm(bin_cloud.points[:, None, :2] - cluster.points[None, ::20, :2], axis=2).min(
@@ -312,13 +309,21 @@ class ScanProcedure:
             # centre toward the camera, so candidates come from the top band only (4.5.1's
             # flattening of it) and the whole cluster is an obstacle the fingers must clear.
             top = cluster.select(cluster.points[:, 2] > cluster.points[:, 2].max() - cfg.bin_top_band_m)
-            sel = select_bin_pick_grasp(
-                top,
-                cfg.grasp,
-                st.geometry,
-                obstacles=np.vstack([others, cluster.points]),
-                feasible=st.feasible_pick(exclude=bad),
-            )
+            try:
+                sel = select_bin_pick_grasp(
+                    top,
+                    cfg.grasp,
+                    st.geometry,
+                    obstacles=np.vstack([others, cluster.points]),
+                    feasible=st.feasible_pick(exclude=bad),
+                )
+            except NoGraspError as exc:
+                if too_wide:
+                    raise GraspError(
+                        f"object is {ext.min() * 1e3:.0f} mm across its narrowest side, the gripper opens "
+                        f"{st.geometry.max_opening_m * 1e3:.0f} mm, and no rim or handle grasp was found"
+                    ) from exc
+                raise
             X_pick = centred_on_top(sel.grasp.X_WG, top)
             if not np.allclose(X_pick, sel.grasp.X_WG) and not st.feasible_pick(exclude=bad)(X_pick):
                 X_pick = sel.grasp.X_WG
