@@ -29,14 +29,11 @@ from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from bench.objects import MESH_SUFFIXES, YCB_MASSES_KG
 from bench.report import write_results
 from recon.asset import AssetConfig, build_asset
 from recon.identification import identify_in_sim
 from robot.errors import ScancellError
-
-MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
-YCB_MASSES_KG = {"003_cracker_box": 0.411, "005_tomato_soup_can": 0.349, "024_bowl": 0.147}
-"""Published YCB object masses (Calli et al. 2015)."""
 
 
 def _objects(

@@ -24,7 +24,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import open3d as o3d
 
-from bench.objects import object_sources
+from bench.objects import DEFAULT_DENSITY_KG_M3, object_mass, object_sources
 from bench.plots import plot_confidence_maps
 from bench.report import write_results
 from robot.coverage import ConfidenceMap
@@ -104,7 +104,10 @@ def dataset_figures(name: str, dataset: Path, out: Path) -> dict[str, Any]:
 
 def loop_figures(name: str, source: str, out: Path, seed: int) -> dict[str, Any]:
     """Coverage reached for one object by the scan loop (pair + regrasps)."""
-    res = run_sim(SimRunConfig(objects=(source,), seed=seed), out / name)
+    cfg = SimRunConfig(
+        objects=(source,), seed=seed, masses_kg=(object_mass(name),), density_kg_m3=DEFAULT_DENSITY_KG_M3
+    )
+    res = run_sim(cfg, out / name)
     done = [r.dataset_dir for r in res.reports if r.outcome == "scanned" and r.dataset_dir is not None]
     if not done or done[0] is None:
         reason = res.reports[0].reason if res.reports else "no report"

@@ -25,7 +25,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
-from bench.objects import object_sources
+from bench.objects import DEFAULT_DENSITY_KG_M3, object_mass, object_sources
 from bench.report import write_results
 from robot.events import Event, GraspOutcome, PhaseChanged
 from robot.grasping import GraspConfig, generate_candidates, select_grasp_pair
@@ -33,14 +33,21 @@ from robot.grasping.selection import pair_costs, score_individual
 from robot.perception import observe_stage, support_points
 from robot.pointcloud import voxel_downsample
 from robot.sim.cell import SimCell
+from robot.sim.demo_objects import demo_object_names
 from robot.sim.objects import prepare_object
 from robot.sim.scan_run import SimRunConfig, layout_of, run_sim
 from robot.sim.scene import stage_pose
 
 
-def planning_figures(source: str, cfg: GraspConfig, repeats: int = 5) -> dict[str, Any]:
+def _prepare(name: str, source: str) -> Any:
+    mass = object_mass(name)
+    density = None if mass is not None or source in demo_object_names() else DEFAULT_DENSITY_KG_M3
+    return prepare_object(source, mass_kg=mass, density_kg_m3=density)
+
+
+def planning_figures(name: str, source: str, cfg: GraspConfig, repeats: int = 5) -> dict[str, Any]:
     """Planning timings on the object's stage cloud (D415-like noise on)."""
-    asset = prepare_object(source)
+    asset = _prepare(name, source)
     cell = SimCell()
     try:
         cell.add_object(asset, stage_pose(cell.config.scene, asset))
@@ -84,7 +91,10 @@ def loop_figures(name: str, source: str, out: Path, seed: int) -> dict[str, Any]
     """One object through the whole loop."""
     events: list[Event] = []
     t = time.perf_counter()
-    res = run_sim(SimRunConfig(objects=(source,), seed=seed), out / name, events.append)
+    cfg = SimRunConfig(
+        objects=(source,), seed=seed, masses_kg=(object_mass(name),), density_kg_m3=DEFAULT_DENSITY_KG_M3
+    )
+    res = run_sim(cfg, out / name, events.append)
     wall = time.perf_counter() - t
     # a display grasp succeeded when the object was still held at the end of the turn (the place follows)
     attempted = sum(1 for e in events if isinstance(e, GraspOutcome) and e.purpose.startswith("display"))
@@ -120,7 +130,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = GraspConfig()
     rows: list[dict[str, Any]] = []
     for name, source in object_sources(args.objects):
-        row: dict[str, Any] = {"object": name, **planning_figures(source, cfg)}
+        row: dict[str, Any] = {"object": name, **planning_figures(name, source, cfg)}
         if not args.no_loop:
             row.update(loop_figures(name, source, args.out, args.seed))
         rows.append(row)

@@ -5,7 +5,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
-MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply")
+MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
+"""Files taken as an object's mesh."""
+YCB_MASSES_KG = {"003_cracker_box": 0.411, "005_tomato_soup_can": 0.349, "024_bowl": 0.147}
+"""Published YCB object masses (Calli et al. 2015), used for the objects of ../shared/objects."""
+DEFAULT_DENSITY_KG_M3 = 400.0
+"""Density assumed for a mesh whose mass is unknown (a typical packaged household object)."""
+
+
+def object_mass(name: str) -> float | None:
+    """Known mass of a benchmark object (None: the demo object's own, or from the density)."""
+    return YCB_MASSES_KG.get(name)
 
 
 def object_sources(objects_dir: Path | None) -> list[tuple[str, str]]:

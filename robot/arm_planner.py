@@ -45,6 +45,8 @@ class ArmPlannerConfig:
     """Bodies allowed to touch an object during the approach and the grasp."""
     transit_speed_scale: float = 0.6
     """Fraction of the joint limits used for free-space moves."""
+    held_speed_scale: float = 0.35
+    """Fraction of the joint limits used for free-space moves carrying an object (less slip)."""
     line_speed_scale: float = 0.15
     """Fraction of the joint limits used for straight approach / lift / retreat lines."""
     sweep_speed_rad_s: float = 1.5
@@ -123,7 +125,10 @@ class ArmPlanner:
     def to_q(self, q_start: ArrayLike, q_goal: ArrayLike, held: HeldObject | None = None) -> JointTrajectory:
         """Collision-free timed move between two configurations."""
         q0, q1 = self._clip(q_start), self._clip(q_goal)
-        return self._within_limits(self.motion.timed(self.motion.plan(q0, q1, held), held))
+        scale = 1.0 if held is None else self.config.held_speed_scale / self.config.transit_speed_scale
+        return self._within_limits(
+            self.motion.timed(self.motion.plan(q0, q1, held), held, scale=min(scale, 1.0))
+        )
 
     def to_pose(
         self,

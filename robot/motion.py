@@ -126,8 +126,11 @@ def plan_cartesian(
         )
         try:
             q_next = kinematics.ik(X, q, restarts=0)
-        except UnreachableError as exc:
-            raise PlanningError(f"{where}: {exc}") from exc
+        except UnreachableError:
+            try:  # a step that stalls just short of the tolerance: a few nearby restarts
+                q_next = kinematics.ik(X, q, restarts=3)
+            except UnreachableError as exc:
+                raise PlanningError(f"{where}: {exc}") from exc
         jump = float(np.max(np.abs(q_next - q)))
         if jump > max_joint_jump_rad:
             raise PlanningError(f"{where}: joints jump {jump:.2f} rad (configuration flip)")
@@ -286,13 +289,16 @@ class MotionPlanner:
         out[0], out[-1] = a, b
         return out
 
-    def time_parametrize(self, path: ArrayLike, method: str = "toppra") -> JointTrajectory:
-        """:func:`time_parametrize` with this planner's (scaled) limits and ``dt_s``."""
+    def time_parametrize(
+        self, path: ArrayLike, method: str = "toppra", scale: float = 1.0
+    ) -> JointTrajectory:
+        """:func:`time_parametrize` with this planner's (scaled) limits and ``dt_s``; ``scale``
+        slows it further (carrying an object)."""
         c = self.config
         return time_parametrize(
             path,
-            self.velocity_limits * c.velocity_scale,
-            self.acceleration_limits * c.acceleration_scale,
+            self.velocity_limits * c.velocity_scale * scale,
+            self.acceleration_limits * c.acceleration_scale * scale,
             c.dt_s,
             method=method,
         )
@@ -302,16 +308,16 @@ class MotionPlanner:
         P = traj.positions_rad
         return all(self.segment_free(P[i], P[i + 1], held, include_start=i == 0) for i in range(len(P) - 1))
 
-    def timed(self, path: ArrayLike, held: HeldSpec | None = None) -> JointTrajectory:
+    def timed(self, path: ArrayLike, held: HeldSpec | None = None, scale: float = 1.0) -> JointTrajectory:
         """Time-parametrised ``path`` (toppra) whose samples are re-checked for collisions.
 
         The spline through the waypoints may cut a corner; when a sample collides the
-        exact-polyline trapezoidal profile is used instead.
+        exact-polyline trapezoidal profile is used instead. ``scale`` < 1 slows the motion.
         """
-        traj = self.time_parametrize(path)
+        traj = self.time_parametrize(path, scale=scale)
         if not self.trajectory_free(traj, held):
             _log.info("spline trajectory leaves the checked path into a collision; using trapezoidal profile")
-            traj = self.time_parametrize(path, method="trapezoidal")
+            traj = self.time_parametrize(path, method="trapezoidal", scale=scale)
         return traj
 
     def plan_cartesian(

@@ -22,6 +22,7 @@ from robot.perception import WorkspaceLayout
 from robot.procedure import ObjectReport, ProcedureConfig, ScanProcedure
 from robot.sim.arm import ARM_ACCELERATION_LIMITS, ARM_JOINTS, ARM_VELOCITY_LIMITS
 from robot.sim.cell import SimCell, SimCellConfig
+from robot.sim.demo_objects import demo_object_names
 from robot.sim.ground_truth import object_pose, true_masks
 from robot.sim.objects import prepare_object
 from robot.sim.scene import SceneConfig, bin_pose
@@ -34,6 +35,11 @@ class SimRunConfig:
 
     objects: tuple[str, ...] = ("box", "can")
     """Demo object names or mesh paths to put in the input bin."""
+    masses_kg: tuple[float | None, ...] = ()
+    """Mass per object (aligned with ``objects``; None or missing: the demo object's own, else
+    from ``density_kg_m3``)."""
+    density_kg_m3: float = 400.0
+    """Density of a mesh object whose mass is not given."""
     seed: int = 0
     """Seed of the bin placement, depth noise and textures."""
     depth_noise: bool = True
@@ -74,13 +80,25 @@ class SimGroundTruth:
         return object_pose(self.cell, held.body), obj, grip
 
 
-def fill_bin(cell: SimCell, sources: Sequence[str], rng: np.random.Generator, seed: int = 0) -> list[str]:
+def fill_bin(
+    cell: SimCell,
+    sources: Sequence[str],
+    rng: np.random.Generator,
+    seed: int = 0,
+    masses_kg: Sequence[float | None] = (),
+    density_kg_m3: float = 400.0,
+) -> list[str]:
     """Drop the objects into the input bin, one layer each; returns their names."""
     names = []
     for i, src in enumerate(sources):
-        asset = prepare_object(src, seed=seed)
+        mass = masses_kg[i] if i < len(masses_kg) else None
+        is_demo = src in demo_object_names()
+        density = None if (mass is not None or is_demo) else density_kg_m3
+        asset = prepare_object(src, seed=seed, mass_kg=mass, density_kg_m3=density)
         if asset.name in cell.object_names():
-            asset = prepare_object(src, name=f"{asset.name}_{i}", seed=seed)
+            asset = prepare_object(
+                src, name=f"{asset.name}_{i}", seed=seed, mass_kg=mass, density_kg_m3=density
+            )
         cell.add_object(asset, bin_pose(cell.config.scene, asset, rng, layer=i))
         names.append(asset.name)
     return names
@@ -120,7 +138,9 @@ def run_sim(cfg: SimRunConfig, out_dir: Path | str, sink: EventSink | None = Non
         noise.enabled = cfg.depth_noise
     cell = SimCell(cell_cfg)
     try:
-        names = fill_bin(cell, cfg.objects, np.random.default_rng(cfg.seed), cfg.seed)
+        names = fill_bin(
+            cell, cfg.objects, np.random.default_rng(cfg.seed), cfg.seed, cfg.masses_kg, cfg.density_kg_m3
+        )
         cell.settle(cfg.settle_s)
         planner = ArmPlanner(
             cell.model,

@@ -1,0 +1,220 @@
+"""Reconstruction quality and speed: scan each object in the sim, reconstruct it, score it against its own mesh.
+
+    python -m bench.recon [--objects DIR] [--quick] --json bench/results/recon.json
+
+``--objects DIR``: one sub-folder per object holding a textured mesh in metres (OBJ/GLB/PLY);
+without it the generated demo objects are used (``--quick``: two of them). Each object is
+captured by the scripted scan (30 Hz, D415-like noise on), reconstructed with the default
+configuration (tsdf backend) and scored. Per object:
+
+- ``chamfer_mm`` (target <= 1.0), ``fscore_1mm`` (>= 0.8), ``fscore_2mm``, ``normal_consistency``,
+  ``volume_iou``: the whole closed mesh after global registration + ICP (metrics.evaluate,
+  1,000,000 samples); ``seen_chamfer_mm`` / ``seen_fscore_1mm``: the same where the surface
+  was observed (the rest is closed-up unseen space, e.g. the bottom);
+- ``track_trans_mm`` / ``track_rot_deg`` (<= 1.0 / 0.5): mean pose error after removing the
+  best constant offset of the object frame (a reconstruction's frame is defined up to one);
+  ``track_raw_trans_mm`` / ``track_raw_rot_deg``: against the true X_CO as they are;
+- ``mask_iou_object`` (>= 0.95), ``mask_iou_gripper`` (>= 0.97): mean over all frames;
+- ``texture_rgb_error``: mean |RGB| difference (0-255) of the baked texture to the reference
+  albedo; ``reference_vs_images_rgb_error`` the same of the albedo to the rendered frames
+  (shading and noise: the floor a texture baked from images can reach);
+- ``watertight``; ``recon_wall_s`` (target <= 60 s) and ``wall_<stage>_s``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import trimesh
+from PIL import Image
+
+from bench.report import write_results
+from recon.dataset import ScanDataset, read_matrix
+from recon.mesh import load_mesh
+from recon.metrics import MetricsConfig, evaluate
+from recon.pipeline import reconstruct
+from robot.transforms import invert, pose_error, transform_points
+
+MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl")
+
+
+def _mean_offset(X: list[np.ndarray], gt: list[np.ndarray]) -> np.ndarray:
+    """Best constant ``T`` with ``gt_i ~ X_i T`` (chordal mean of the per-frame offsets)."""
+    D = np.stack([invert(a) @ b for a, b in zip(X, gt, strict=True)])
+    U, _, Vt = np.linalg.svd(D[:, :3, :3].sum(axis=0))
+    T = np.eye(4)
+    T[:3, :3] = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+    T[:3, 3] = D[:, :3, 3].mean(axis=0)
+    return T
+
+
+def tracking_errors(ds: ScanDataset, out: Path) -> tuple[dict[str, float], np.ndarray]:
+    """Mean translation (mm) / rotation (deg) errors of the tracked X_CO, offset-aligned and raw,
+    and the offset ``T`` (true X_CO ~ tracked X_CO T)."""
+    X = [read_matrix(out / "tracking/ob_in_cam" / f"{i:06d}.txt", (4, 4)) for i in range(len(ds))]
+    gt = [invert(ds.X_WC) @ ds.gt_X_WO(i) for i in range(len(ds))]
+    T = _mean_offset(X, gt)
+    rel = np.array([pose_error(a @ T, b) for a, b in zip(X, gt, strict=True)])
+    raw = np.array([pose_error(a, b) for a, b in zip(X, gt, strict=True)])
+    return {
+        "track_trans_mm": float(rel[:, 0].mean() * 1e3),
+        "track_trans_p95_mm": float(np.percentile(rel[:, 0], 95) * 1e3),
+        "track_rot_deg": float(np.degrees(rel[:, 1].mean())),
+        "track_raw_trans_mm": float(raw[:, 0].mean() * 1e3),
+        "track_raw_rot_deg": float(np.degrees(raw[:, 1].mean())),
+    }, T
+
+
+def texture_error(ds: ScanDataset, out: Path, reference: trimesh.Trimesh, T: np.ndarray) -> dict[str, float]:
+    """Mean absolute RGB difference (0-255) of the baked texture to the reference's albedo, the
+    reconstruction placed by the true poses (geometry alone cannot fix a can's turn), and
+    the same for the reference against the camera images (the shading floor)."""
+    import json
+
+    from scipy.spatial import cKDTree
+
+    vis = sorted((out / "texture").glob("*.obj"))
+    if not vis or not isinstance(getattr(reference, "visual", None), trimesh.visual.TextureVisuals):
+        return {}
+    rec = trimesh.load(vis[0], force="mesh")
+    X_OOc = np.asarray(json.loads((out / "mesh/mesh.json").read_text())["X_OOc"])
+    rec.apply_transform(invert(T) @ X_OOc)
+    pr, _, cr = trimesh.sample.sample_surface(rec, 30000, sample_color=True, seed=0)
+    pg, _, cg = trimesh.sample.sample_surface(reference, 60000, sample_color=True, seed=1)
+    _, idx = cKDTree(pg).query(pr)
+    err = float(np.abs(cr[:, :3].astype(float) - cg[idx, :3].astype(float)).mean())
+    floor = []
+    for i in np.linspace(0, len(ds) - 1, 6).round().astype(int):
+        pc = transform_points(invert(ds.X_WC) @ ds.gt_X_WO(int(i)), pg)
+        u = np.rint(pc[:, 0] / pc[:, 2] * ds.K[0, 0] + ds.K[0, 2]).astype(int)
+        v = np.rint(pc[:, 1] / pc[:, 2] * ds.K[1, 1] + ds.K[1, 2]).astype(int)
+        ok = (u >= 0) & (u < ds.width) & (v >= 0) & (v < ds.height)
+        d = ds.depth(int(i))
+        ok[ok] = np.abs(d[v[ok], u[ok]] - pc[ok, 2]) < 0.002
+        img = ds.rgb(int(i))[v[ok], u[ok]].astype(float)
+        floor.append(float(np.abs(img - cg[ok, :3].astype(float)).mean()))
+    return {"texture_rgb_error": err, "reference_vs_images_rgb_error": float(np.mean(floor))}
+
+
+def mask_ious(ds: ScanDataset, out: Path) -> dict[str, float]:
+    """Mean IoU of the object and gripper masks against the simulator's."""
+    res: dict[str, list[float]] = {"object": [], "gripper": []}
+    for i in range(len(ds)):
+        for kind, ours, gt in (
+            ("object", "masks", "ground_truth/masks"),
+            ("gripper", "gripper_masks", "ground_truth/gripper_masks"),
+        ):
+            a = np.asarray(Image.open(out / "segmentation" / ours / f"{i:06d}.png")) > 0
+            b = ds.mask(i, gt) > 0
+            res[kind].append(float((a & b).sum() / max((a | b).sum(), 1)))
+    return {
+        "mask_iou_object": float(np.mean(res["object"])),
+        "mask_iou_gripper": float(np.mean(res["gripper"])),
+    }
+
+
+def _reference(source: str) -> trimesh.Trimesh:
+    if Path(source).exists():
+        return load_mesh(source)
+    from robot.sim.demo_objects import demo_mesh
+
+    return demo_mesh(source)
+
+
+def run_object(label: str, source: str, work: Path, samples: int, capture_hz: float) -> dict[str, Any]:
+    """Capture, reconstruct and score one object."""
+    from robot.sim.scripted_capture import ScriptedCaptureConfig, run_scripted_capture
+
+    cap = run_scripted_capture(
+        ScriptedCaptureConfig(object_source=source, depth_noise=True, capture_hz=capture_hz),
+        work / f"scan_{label}",
+        overwrite=True,
+    )
+    ds = ScanDataset(cap.dataset_dir)
+    res = reconstruct(ds, work / f"recon_{label}")
+    out = res.out_dir
+    mesh = load_mesh(out / "mesh/mesh.ply")
+    observed = np.load(out / "mesh/observed.npy")
+    ref = _reference(source)
+    scores = evaluate(
+        mesh,
+        ref,
+        MetricsConfig(n_samples=samples),
+        face_observed=observed[mesh.faces].all(axis=1),
+    )
+    row: dict[str, Any] = {"object": label, "frames": len(ds)}
+    keys = (
+        "chamfer_mm",
+        "fscore_1mm",
+        "fscore_2mm",
+        "normal_consistency",
+        "volume_iou",
+        "seen_chamfer_mm",
+        "seen_fscore_1mm",
+        "seen_area_fraction",
+    )
+    row.update({k: scores.get(k) for k in keys})
+    track, T = tracking_errors(ds, out)
+    row.update(track)
+    row.update(texture_error(ds, out, ref, T))
+    row.update(mask_ious(ds, out))
+    row["watertight"] = bool(res.report["watertight"])
+    row["recon_wall_s"] = float(res.report["recon_wall_s"])
+    row.update({f"wall_{k}_s": float(v) for k, v in res.report["stage_wall_s"].items()})
+    row["capture_wall_s"] = float(cap.wall_s)
+    return row
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--objects", type=Path, default=None, help="folder with one sub-folder per object mesh")
+    ap.add_argument("--json", type=Path, default=Path("bench/results/recon.json"))
+    ap.add_argument("--quick", action="store_true", help="two objects only")
+    ap.add_argument("--samples", type=int, default=1_000_000, help="surface samples per mesh")
+    ap.add_argument("--capture-hz", type=float, default=30.0)
+    ap.add_argument("--work", type=Path, default=None, help="keep scans and runs here (default: a temp dir)")
+    args = ap.parse_args(argv)
+    if args.objects is not None:
+        objs = []
+        for sub in sorted(p for p in args.objects.iterdir() if p.is_dir()):
+            meshes = sorted(p for p in sub.rglob("*") if p.suffix.lower() in MESH_SUFFIXES)
+            if meshes:
+                objs.append((sub.name, str(meshes[0])))
+    else:
+        from robot.sim.demo_objects import demo_object_names
+
+        objs = [(n, n) for n in demo_object_names()]
+    if args.quick:
+        objs = objs[:2]
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench_recon_") as tmp:
+        work = args.work or Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        for label, source in objs:
+            print(f"== {label}", flush=True)
+            try:
+                rows.append(run_object(label, source, work, args.samples, args.capture_hz))
+            except Exception as exc:
+                rows.append({"object": label, "error": f"{type(exc).__name__}: {exc}"})
+            print(rows[-1], flush=True)
+    targets = {
+        "chamfer_mm": 1.0,
+        "fscore_1mm": 0.8,
+        "track_trans_mm": 1.0,
+        "track_rot_deg": 0.5,
+        "mask_iou_object": 0.95,
+        "mask_iou_gripper": 0.97,
+        "recon_wall_s": 60.0,
+    }
+    write_results(args.json, "recon", {"objects": rows, "targets": targets}, rows)
+
+
+if __name__ == "__main__":
+    main()
