@@ -132,6 +132,9 @@ def sim_run(
     method: Annotated[
         str, typer.Option(help="display-grasp method: pair (Method 2) or sequential (Method 1)")
     ] = "pair",
+    density: Annotated[
+        float, typer.Option(help="density (kg/m^3) of mesh objects, whose mass is unknown")
+    ] = 400.0,
 ) -> None:
     """Fill the input bin, scan every object (bin -> stage -> two displays -> output bin), print a table."""
     from rich.table import Table
@@ -143,7 +146,7 @@ def sim_run(
     if not names:
         console.print("[bold red]error:[/] --objects is empty")
         raise typer.Exit(2)
-    cfg = SimRunConfig(objects=names, seed=seed, depth_noise=noise)
+    cfg = SimRunConfig(objects=names, seed=seed, depth_noise=noise, density_kg_m3=density)
     with _errors():
         try:
             cfg.procedure.grasp = dataclasses.replace(cfg.procedure.grasp, method=DisplayMethod(method))
