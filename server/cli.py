@@ -206,13 +206,10 @@ def demo(
 def _register_commands() -> None:
     """Commands that live in their own modules (server/commands/)."""
     from server.commands.asset import register as register_asset
+    from server.commands.recon import register as register_recon
 
-    register_asset(app)
-    try:
-        from server.commands.recon import register as register_recon
-    except ImportError:  # pragma: no cover - recon commands not installed
-        return
     register_recon(app)
+    register_asset(app)
 
 
 _register_commands()

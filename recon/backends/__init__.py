@@ -1,0 +1,77 @@
+"""Reconstruction backends, registered by name in :data:`BACKENDS`.
+
+A backend turns tracked, masked RGBD frames (:class:`FusionInput`) into a raw surface in
+the object frame O (:class:`BackendResult`); :mod:`recon.mesh` cleans and closes it.
+``tsdf`` (CPU, numpy) is built in; other backends (neural, ...) register beside it and
+stay listed when their optional dependency is missing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robot.registry import Registry
+
+Progress = Callable[[float, str], None]
+
+
+@dataclass
+class FusionInput:
+    """What a backend fuses: per frame colour, depth, masks and the tracked pose."""
+
+    K: NDArray[np.float64]
+    """3x3 intrinsics (px)."""
+    rgb: list[NDArray[np.uint8]]
+    """HxWx3 uint8 colour frames."""
+    depth_m: list[NDArray[np.float32]]
+    """HxW float32 depth (m, 0 = invalid)."""
+    object_masks: list[NDArray[np.uint8]]
+    """HxW uint8 0/255 object masks."""
+    gripper_masks: list[NDArray[np.uint8]]
+    """HxW uint8 0/255 gripper masks (excluded from fusion, never carved)."""
+    X_CO: list[NDArray[np.float64]]
+    """Tracked object pose in the camera per frame, 4x4."""
+    gripper_volumes_O: list[Callable[[NDArray[np.float64]], NDArray[np.bool_]]] = field(default_factory=list)
+    """Per frame, a test ``inside(p_O (N, 3)) -> (N,) bool`` of the gripper's volume in O
+    (known to be empty of object), or an empty list when unknown."""
+
+
+@dataclass
+class BackendResult:
+    """A raw surface in O and the backend's volume, for the mesh stage."""
+
+    vertices: NDArray[np.float64]
+    """(V, 3) vertices in O (m)."""
+    faces: NDArray[np.int64]
+    """(F, 3) triangles."""
+    vertex_observed: NDArray[np.bool_]
+    """(V,) True where the surface comes from observed depth, False where it closes unseen space."""
+    vertex_colors: NDArray[np.uint8] | None = None
+    """(V, 3) fused colours, when the backend keeps them."""
+    info: dict[str, Any] = field(default_factory=dict)
+    """Backend facts for report.json (voxel size, grid shape, timings)."""
+
+
+class Backend(Protocol):
+    """A reconstruction backend."""
+
+    def reconstruct(self, inputs: FusionInput, progress: Progress | None = None) -> BackendResult:
+        """Fuse the frames into a surface in O."""
+        ...
+
+
+BACKENDS: Registry[Backend] = Registry[Backend]("reconstruction backend")
+"""Backends by name: ``BACKENDS.create("tsdf", **config_fields)``."""
+
+
+@BACKENDS.register("tsdf", requires=("numpy", "skimage"))
+def _make_tsdf(**kwargs: Any) -> Backend:
+    """Dense TSDF with free-space carving on the CPU (numpy); closes unseen space."""
+    from recon.backends.tsdf import TSDFBackend, TSDFConfig
+
+    return TSDFBackend(TSDFConfig(**kwargs))

@@ -1,0 +1,223 @@
+"""Dense TSDF fusion with free-space carving, in the object frame O, on the CPU.
+
+Every frame updates a dense voxel grid in O, vectorised over voxels: voxel centres are
+moved into the camera with the tracked ``X_CO``, projected through ``K`` and compared
+with the frame's depth.
+
+- Object pixels fuse a truncated signed distance ``clip((d - z) / trunc, -1, 1)`` (and colour
+  within the truncation band), gripper pixels are skipped.
+- Free space is carved: a voxel in front of any valid depth (beyond the truncation) is
+  empty, and so is a voxel seen through a pixel with no return that is not near the
+  object mask; voxels inside the gripper's own volume are empty too.
+- Voxels never observed (under the palm, the barely visible bottom) count as inside, so
+  the zero level set is closed: observed surface where the object was seen, the carved
+  (visual-hull) boundary elsewhere.
+
+The voxel size follows the object's size: ``longest side / voxels_across`` clipped to
+``[min_voxel_m, max_voxel_m]``. Units: metres.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from recon.backends import BackendResult, FusionInput, Progress
+from robot.errors import InvalidInputError
+from robot.transforms import invert, transform_points
+
+F64 = NDArray[np.float64]
+
+
+@dataclass
+class TSDFConfig:
+    """Settings of :class:`TSDFBackend`."""
+
+    voxel_size_m: float | None = None
+    """Voxel edge (m); None picks it from the object's size."""
+    voxels_across: int = 110
+    """With ``voxel_size_m`` None: voxels along the object's longest side."""
+    min_voxel_m: float = 0.001
+    """Smallest automatic voxel (m)."""
+    max_voxel_m: float = 0.004
+    """Largest automatic voxel (m)."""
+    trunc_voxels: float = 4.0
+    """Truncation distance in voxels."""
+    min_trunc_m: float = 0.004
+    """Smallest truncation distance (m); should exceed a few depth-noise sigmas."""
+    margin_m: float = 0.0015
+    """Grid margin (m) around the observed points. The grid's faces close what was never
+    seen beyond them (e.g. the bottom is closed flat at the lowest observed points, as the
+    thesis fills it from the bottommost points)."""
+    max_frames: int = 80
+    """Fuse at most this many frames, evenly spaced."""
+    carve: bool = True
+    """Carve free space and close the unseen space (watertight field)."""
+    retire_trunc: float = 3.0
+    """A voxel carved this many truncation distances in front of a surface is not visited again."""
+    gripper_every: int = 6
+    """Carve the gripper's own volume on every this many fused frames (it barely moves in O)."""
+    carve_no_return: bool = False
+    """Also carve along pixels with no depth return away from the object mask (safe where the
+    background is out of range; off by default, since drop-outs on the object would carve it)."""
+    carve_guard_px: int = 3
+    """Pixels with no depth return within this distance of the object mask are not carved."""
+    max_voxels: int = 6_000_000
+    """Refuse grids larger than this."""
+
+
+def _largest_cluster(P: F64, cell_m: float) -> F64:
+    """Points of the largest 26-connected component of their ``cell_m`` occupancy grid
+    (drops stray mask pixels far from the object before the grid bounds are taken)."""
+    ijk = np.floor((P - P.min(axis=0)) / cell_m).astype(np.int64)
+    occ = np.zeros(tuple(ijk.max(axis=0) + 1), dtype=bool)
+    occ[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+    lab, n = ndimage.label(occ, structure=np.ones((3, 3, 3)))
+    if n <= 1:
+        return P
+    sizes = ndimage.sum_labels(occ, lab, index=np.arange(1, n + 1))
+    keep = lab[ijk[:, 0], ijk[:, 1], ijk[:, 2]] == int(np.argmax(sizes)) + 1
+    return P[keep]
+
+
+class TSDFBackend:
+    """The ``tsdf`` backend (see the module docstring)."""
+
+    def __init__(self, config: TSDFConfig) -> None:
+        self.config = config
+
+    def _grid(self, inputs: FusionInput, idx: list[int]) -> tuple[F64, float, tuple[int, int, int]]:
+        c = self.config
+        K = inputs.K
+        pts = []
+        for i in idx:
+            d, m = inputs.depth_m[i], inputs.object_masks[i] > 0
+            vs, us = np.nonzero(m & (d > 0))
+            if len(vs) == 0:
+                continue
+            sel = slice(None, None, max(len(vs) // 3000, 1))
+            z = d[vs[sel], us[sel]].astype(np.float64)
+            p_C = np.stack([(us[sel] - K[0, 2]) * z / K[0, 0], (vs[sel] - K[1, 2]) * z / K[1, 1], z], 1)
+            pts.append(transform_points(invert(inputs.X_CO[i]), p_C))
+        if not pts:
+            raise InvalidInputError("fusion: every object mask is empty (nothing to reconstruct)")
+        P = _largest_cluster(np.concatenate(pts), 0.005)
+        lo, hi = np.percentile(P, 0.05, axis=0), np.percentile(P, 99.95, axis=0)
+        size = float((hi - lo).max())
+        vox = c.voxel_size_m or float(np.clip(size / c.voxels_across, c.min_voxel_m, c.max_voxel_m))
+        lo = lo - c.margin_m
+        hi = hi + c.margin_m
+        shape = tuple(int(s) for s in np.ceil((hi - lo) / vox).astype(int) + 1)
+        if int(np.prod(shape)) > c.max_voxels:
+            vox *= (np.prod(shape) / c.max_voxels) ** (1 / 3) * 1.01
+            shape = tuple(int(s) for s in np.ceil((hi - lo) / vox).astype(int) + 1)
+        return lo, vox, (shape[0], shape[1], shape[2])
+
+    def reconstruct(self, inputs: FusionInput, progress: Progress | None = None) -> BackendResult:
+        """Fuse the frames and extract the zero level set by marching cubes (vertices in O)."""
+        from skimage.measure import marching_cubes
+
+        c = self.config
+        report = progress or (lambda f, s: None)
+        t0 = time.perf_counter()
+        n = len(inputs.depth_m)
+        if n == 0:
+            raise InvalidInputError("fusion: no frames")
+        idx = sorted(set(np.linspace(0, n - 1, min(n, c.max_frames)).round().astype(int).tolist()))
+        origin, vox, shape = self._grid(inputs, idx)
+        trunc = max(c.trunc_voxels * vox, c.min_trunc_m)
+        ii, jj, kk = np.meshgrid(*(np.arange(s, dtype=np.float32) for s in shape), indexing="ij")
+        P = (
+            np.stack([ii.ravel(), jj.ravel(), kk.ravel()], 1) * np.float32(vox) + origin.astype(np.float32)
+        ).astype(np.float32)
+        del ii, jj, kk
+        N = len(P)
+        tsdf = np.zeros(N, np.float32)
+        weight = np.zeros(N, np.float32)
+        free = np.zeros(N, np.uint16)
+        col = np.zeros((N, 3), np.float32)
+        colw = np.zeros(N, np.float32)
+        K = inputs.K.astype(np.float32)
+        H, W = inputs.depth_m[0].shape
+        # spread the frame order so early frames carve most of the free space, then retire
+        # voxels carved far from any surface: later frames only visit the rest
+        order = [idx[j] for j in np.argsort((np.arange(len(idx)) * 0.6180339887) % 1.0)]
+        active = np.arange(N)
+        for step, i in enumerate(order):
+            X = inputs.X_CO[i].astype(np.float32)
+            p = P[active] @ X[:3, :3].T + X[:3, 3]
+            z = p[:, 2]
+            ok = z > 1e-3
+            zs = np.where(ok, z, 1.0)
+            u = np.rint(p[:, 0] / zs * K[0, 0] + K[0, 2]).astype(np.int32)
+            v = np.rint(p[:, 1] / zs * K[1, 1] + K[1, 2]).astype(np.int32)
+            ok &= (u >= 0) & (u < W) & (v >= 0) & (v < H)
+            sel = active[ok]
+            flat = v[ok] * W + u[ok]
+            d = inputs.depth_m[i].reshape(-1)[flat]
+            obj_img = inputs.object_masks[i] > 0
+            obj = obj_img.reshape(-1)[flat]
+            grip = (inputs.gripper_masks[i] > 0).reshape(-1)[flat]
+            sdf = d - z[ok]
+            upd = obj & ~grip & (d > 0) & (sdf > -trunc)
+            su = sel[upd]
+            tsdf[su] += np.clip(sdf[upd] / trunc, -1.0, 1.0)
+            weight[su] += 1.0
+            band = upd & (np.abs(sdf) < trunc)
+            sb = sel[band]
+            col[sb] += inputs.rgb[i].reshape(-1, 3)[flat[band]]
+            colw[sb] += 1.0
+            if c.carve:
+                guard = (
+                    obj
+                    if not c.carve_no_return
+                    else ndimage.binary_dilation(obj_img, iterations=c.carve_guard_px).reshape(-1)[flat]
+                )
+                nodepth = (d <= 0) & ~guard & ~grip if c.carve_no_return else np.zeros_like(obj)
+                carve = ((d > 0) & (sdf > trunc)) | nodepth
+                free[sel[carve]] += 1
+                far = sel[((d > 0) & (sdf > c.retire_trunc * trunc)) | nodepth]
+                retired = np.zeros(N, bool)
+                retired[far] = weight[far] == 0
+                if inputs.gripper_volumes_O and step % c.gripper_every == 0:
+                    ing = inputs.gripper_volumes_O[i](P[active].astype(np.float64))
+                    free[active[ing]] += 1
+                    retired[active[ing]] = weight[active[ing]] == 0
+                active = active[~retired[active]]
+            report((step + 1) / len(idx), f"fusing frame {step + 1}/{len(idx)}")
+        seen = weight > 0
+        field = np.ones(N, np.float32)
+        field[seen] = tsdf[seen] / weight[seen]
+        if c.carve:
+            field[~seen & (free == 0)] = -1.0
+        else:
+            field[~seen] = 1.0
+        vol = field.reshape(shape)
+        vol = np.pad(vol, 1, constant_values=1.0)
+        if vol.min() >= 0 or vol.max() <= 0:
+            raise InvalidInputError("fusion: the fused volume holds no surface (check masks and poses)")
+        verts, faces, _, _ = marching_cubes(vol, level=0.0, spacing=(vox, vox, vox), allow_degenerate=True)
+        verts = verts - vox + origin  # undo the padding
+        g = np.clip(np.rint((verts - origin) / vox).astype(int), 0, np.array(shape) - 1)
+        gi = np.ravel_multi_index((g[:, 0], g[:, 1], g[:, 2]), shape)
+        observed = seen[gi] & (np.abs(field[gi]) < 0.999)
+        colours = np.full((len(verts), 3), 128, np.uint8)
+        has = colw[gi] > 0
+        colours[has] = np.clip(col[gi[has]] / colw[gi[has], None], 0, 255).astype(np.uint8)
+        info = {
+            "voxel_size_m": vox,
+            "trunc_m": trunc,
+            "grid_shape": list(shape),
+            "grid_origin_O": origin.tolist(),
+            "frames_fused": len(idx),
+            "seen_voxels": int(seen.sum()),
+            "free_voxels": int((free > 0).sum()),
+            "wall_s": time.perf_counter() - t0,
+        }
+        return BackendResult(
+            np.asarray(verts, np.float64), np.asarray(faces, np.int64), observed, colours, info
+        )

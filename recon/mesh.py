@@ -1,0 +1,191 @@
+"""From a backend's raw surface to a clean, closed, decimated mesh in a canonical frame.
+
+Steps: merge duplicate vertices, keep the largest connected component, close holes,
+orient faces outwards, decimate to a target face count (fast-simplification, quadric
+error) and check the result: watertight, consistently wound, edge- and vertex-manifold
+(manifold3d accepts it) with a positive volume. A decimation that breaks any check is
+retried gentler, then dropped. The canonical object frame O' has its origin at the
+mesh's volume centroid and its axes parallel to the tracking frame O (the frame of the
+first grasp's ``X_GO`` estimate); ``X_OO'`` is returned. Units: metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from robot.errors import MeshError
+
+F64 = NDArray[np.float64]
+
+
+@dataclass
+class MeshConfig:
+    """Settings of :func:`build_mesh`."""
+
+    target_faces: int = 20000
+    """Decimate to about this many triangles (0 keeps all)."""
+    keep_largest: bool = True
+    """Keep only the largest connected component."""
+    smooth_iterations: int = 0
+    """Taubin smoothing passes before decimation (0 = none)."""
+
+
+@dataclass
+class MeshResult:
+    """The finished mesh and the checks it passed."""
+
+    mesh: trimesh.Trimesh
+    """Closed triangle mesh in the canonical frame O' (m)."""
+    vertex_observed: NDArray[np.bool_]
+    """(V,) True where the vertex lies on observed surface, False on closed-up unseen space."""
+    X_OOc: F64
+    """Pose of the canonical frame O' in the tracking frame O (a translation to the centroid)."""
+    checks: dict[str, Any] = field(default_factory=dict)
+    """Watertight, winding, manifold, volume, faces before/after decimation."""
+
+
+def load_mesh(path: Path | str) -> trimesh.Trimesh:
+    """A triangle mesh from a file (scenes concatenated); MeshError when it holds no triangles."""
+    p = Path(path)
+    if not p.is_file():
+        raise MeshError(f"{p}: mesh file does not exist")
+    m = trimesh.load(p, force="mesh", process=False)
+    if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:
+        raise MeshError(f"{p}: holds no triangles")
+    return m
+
+
+def mesh_checks(mesh: trimesh.Trimesh) -> dict[str, Any]:
+    """Watertight / winding / manifold (manifold3d) / volume of a mesh, checked not assumed."""
+    out: dict[str, Any] = {
+        "watertight": bool(mesh.is_watertight),
+        "winding_consistent": bool(mesh.is_winding_consistent),
+        "faces": len(mesh.faces),
+        "vertices": len(mesh.vertices),
+    }
+    try:
+        import manifold3d
+
+        m = manifold3d.Manifold(
+            manifold3d.Mesh(
+                vert_properties=np.asarray(mesh.vertices, np.float32),
+                tri_verts=np.asarray(mesh.faces, np.uint32),
+            )
+        )
+        out["manifold"] = m.status() == manifold3d.Error.NoError and not m.is_empty()
+    except Exception as exc:
+        out["manifold"] = False
+        out["manifold_error"] = str(exc)
+    out["volume_m3"] = float(mesh.volume) if out["watertight"] else None
+    out["ok"] = bool(
+        out["watertight"] and out["winding_consistent"] and out["manifold"] and (out["volume_m3"] or 0) > 0
+    )
+    return out
+
+
+def _via_manifold(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """Round trip through manifold3d (drops duplicate and folded faces); the input when it refuses."""
+    import manifold3d
+
+    try:
+        M = manifold3d.Manifold(
+            manifold3d.Mesh(
+                vert_properties=np.asarray(mesh.vertices, np.float32),
+                tri_verts=np.asarray(mesh.faces, np.uint32),
+            )
+        )
+    except Exception:
+        return mesh
+    if M.status() != manifold3d.Error.NoError or M.is_empty():
+        return mesh
+    out = M.to_mesh()
+    return trimesh.Trimesh(
+        np.asarray(out.vert_properties, np.float64)[:, :3], np.asarray(out.tri_verts, np.int64), process=False
+    )
+
+
+def _close(mesh: trimesh.Trimesh, keep_largest: bool) -> trimesh.Trimesh:
+    mesh.merge_vertices()
+    mesh.update_faces(mesh.nondegenerate_faces())
+    mesh.remove_unreferenced_vertices()
+    if keep_largest:
+        parts = mesh.split(only_watertight=False)
+        if len(parts) > 1:
+            mesh = max(parts, key=lambda p: len(p.faces))
+    if not mesh.is_watertight:
+        trimesh.repair.fill_holes(mesh)
+    trimesh.repair.fix_normals(mesh)
+    if not mesh.is_watertight:
+        mesh = _via_manifold(mesh)
+        trimesh.repair.fix_normals(mesh)
+    return mesh
+
+
+def _decimate(mesh: trimesh.Trimesh, target: int) -> tuple[trimesh.Trimesh, dict[str, Any]]:
+    import fast_simplification
+
+    if target <= 0 or len(mesh.faces) <= target:
+        return mesh, {"decimated": False}
+    for extra in (1.0, 1.5, 2.5):
+        reduction = max(0.0, min(0.99, 1.0 - extra * target / len(mesh.faces)))
+        v, f = fast_simplification.simplify(
+            np.asarray(mesh.vertices, np.float32),
+            np.asarray(mesh.faces, np.int32),
+            target_reduction=reduction,
+        )
+        cand = _close(
+            trimesh.Trimesh(np.asarray(v, np.float64), np.asarray(f, np.int64), process=False), True
+        )
+        chk = mesh_checks(cand)
+        if chk["ok"]:
+            return cand, {"decimated": True, "reduction": reduction}
+    return mesh, {"decimated": False, "reason": "every decimation broke a check; kept the full mesh"}
+
+
+def build_mesh(
+    vertices: F64,
+    faces: NDArray[np.int64],
+    vertex_observed: NDArray[np.bool_],
+    config: MeshConfig | None = None,
+) -> MeshResult:
+    """Clean, close, decimate and check a raw surface in O; raise MeshError if it cannot be closed."""
+    c = config or MeshConfig()
+    if len(faces) == 0:
+        raise MeshError("mesh: the backend produced no triangles")
+    raw = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
+    mesh = _close(raw, c.keep_largest)
+    if c.smooth_iterations > 0:
+        trimesh.smoothing.filter_taubin(mesh, iterations=c.smooth_iterations)
+    before = mesh_checks(mesh)
+    if not before["ok"]:
+        raise MeshError(f"mesh: the fused surface is not closed and manifold after repair ({before})")
+    full = mesh
+    mesh, dec = _decimate(mesh, c.target_faces)
+    if dec.get("decimated"):
+        # decimated surface -> dense samples of the full one (includes a ~0.1 mm sampling floor)
+        dense = trimesh.sample.sample_surface(full, 200000, seed=0)[0]
+        d, _ = cKDTree(dense).query(trimesh.sample.sample_surface(mesh, 20000, seed=1)[0])
+        dec["decimation_error_mean_mm"], dec["decimation_error_p99_mm"] = (
+            float(d.mean() * 1e3),
+            float(np.percentile(d, 99) * 1e3),
+        )
+    checks = mesh_checks(mesh)
+    checks.update(dec)
+    checks["faces_before_decimation"] = before["faces"]
+    _, nearest = cKDTree(np.asarray(vertices)).query(mesh.vertices)
+    observed = np.asarray(vertex_observed, bool)[nearest]
+    centroid = np.asarray(mesh.center_mass, np.float64)
+    X_OOc = np.eye(4)
+    X_OOc[:3, 3] = centroid
+    mesh.apply_translation(-centroid)
+    checks["observed_area_fraction"] = float(
+        (mesh.area_faces * observed[mesh.faces].mean(axis=1)).sum() / max(mesh.area, 1e-12)
+    )
+    return MeshResult(mesh, observed, X_OOc, checks)

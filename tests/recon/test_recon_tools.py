@@ -1,0 +1,94 @@
+"""Metrics, the BundleSDF import with model-free tracking, and the recon CLI commands."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+import typer
+from typer.testing import CliRunner
+
+from recon.bundlesdf import import_bundlesdf
+from recon.dataset import ScanDataset
+from recon.metrics import MetricsConfig, evaluate
+from recon.tracking import Tracker, TrackerConfig, has_kinematics
+from robot.errors import DatasetError
+from robot.transforms import invert, make_pose, pose_error, rot_z
+from server.commands.recon import register
+
+
+def test_metrics_of_a_moved_copy_are_perfect() -> None:
+    ref = trimesh.creation.box((0.08, 0.05, 0.03))
+    moved = ref.copy()
+    moved.apply_transform(make_pose(rot_z(0.4), [0.1, -0.02, 0.05]))
+    s = evaluate(moved, ref, MetricsConfig(n_samples=20000))
+    assert s["chamfer_mm"] < 0.6 and s["fscore_2mm"] > 0.99  # 20k samples: ~0.4 mm sampling floor
+    assert s["normal_consistency"] > 0.98 and s["volume_iou"] > 0.97
+    bigger = trimesh.creation.box((0.084, 0.05, 0.03))
+    assert evaluate(bigger, ref, MetricsConfig(n_samples=20000))["volume_iou"] < 0.97
+
+
+def _bundlesdf(scan_dir: Path, dst: Path, frames: list[int], poses: bool) -> Path:
+    ds = ScanDataset(scan_dir)
+    for sub in ("rgb", "depth", "masks", "ob_in_cam"):
+        (dst / sub).mkdir(parents=True)
+    for j, i in enumerate(frames):
+        shutil.copyfile(scan_dir / "rgb" / f"{i:06d}.png", dst / "rgb" / f"{j:06d}.png")
+        shutil.copyfile(scan_dir / "depth" / f"{i:06d}.png", dst / "depth" / f"{j:06d}.png")
+        shutil.copyfile(scan_dir / "ground_truth/masks" / f"{i:06d}.png", dst / "masks" / f"{j:06d}.png")
+        np.savetxt(dst / "ob_in_cam" / f"{j:06d}.txt", invert(ds.X_WC) @ ds.gt_X_WO(i))
+    if not poses:
+        shutil.rmtree(dst / "ob_in_cam")
+    np.savetxt(dst / "cam_K.txt", ds.K)
+    return dst
+
+
+def test_import_and_model_free_tracking(scan_dir: Path, tmp_path: Path) -> None:
+    src = _bundlesdf(scan_dir, tmp_path / "bsdf", list(range(0, 12)), poses=False)
+    ds = ScanDataset(import_bundlesdf(src, tmp_path / "scan"))
+    assert len(ds) == 12 and not has_kinematics(ds)
+    masks = [ds.mask(i) for i in range(len(ds))]
+    res = Tracker(TrackerConfig()).track(ds, masks)
+    full = ScanDataset(scan_dir)
+    truth = [invert(full.X_WC) @ full.gt_X_WO(i) for i in range(12)]
+    T = invert(res.X_CO[0]) @ truth[0]
+    err = np.array([pose_error(a @ T, b) for a, b in zip(res.X_CO, truth, strict=True)])
+    assert err[:, 0].mean() < 3e-3 and np.degrees(err[:, 1].mean()) < 2.0, err
+
+
+def test_import_rejects_mismatched_counts_and_bad_K(scan_dir: Path, tmp_path: Path) -> None:
+    src = _bundlesdf(scan_dir, tmp_path / "bsdf", [0, 1, 2], poses=True)
+    (src / "ob_in_cam" / "000002.txt").unlink()
+    with pytest.raises(DatasetError, match="2 files for 3 frames"):
+        import_bundlesdf(src, tmp_path / "scan")
+    np.savetxt(src / "cam_K.txt", np.eye(4))
+    with pytest.raises(DatasetError, match="3x3"):
+        import_bundlesdf(src, tmp_path / "scan")
+
+
+def test_cli_eval_and_import(scan_dir: Path, tmp_path: Path) -> None:
+    app = typer.Typer()
+    register(app)
+
+    @app.callback()
+    def _root() -> None:
+        """Root so sub-commands keep their names."""
+
+    runner = CliRunner()
+    a, b = tmp_path / "a.ply", tmp_path / "b.ply"
+    trimesh.creation.box((0.05, 0.05, 0.05)).export(a)
+    trimesh.creation.box((0.05, 0.05, 0.052)).export(b)
+    r = runner.invoke(app, ["eval", "--reference", str(a), "--mesh", str(b), "--samples", "20000"])
+    assert r.exit_code == 0, r.output
+    assert "chamfer_mm" in r.output and "volume_iou" in r.output
+    r = runner.invoke(app, ["eval", "--reference", str(a), "--mesh", str(tmp_path / "nope.obj")])
+    assert r.exit_code == 2
+    r = runner.invoke(app, ["reconstruct", str(tmp_path / "missing"), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2
+    src = _bundlesdf(scan_dir, tmp_path / "bsdf", [0, 1], poses=True)
+    r = runner.invoke(app, ["import", str(src), "--out", str(tmp_path / "imp")])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "imp" / "meta.json").is_file() and len(ScanDataset(tmp_path / "imp")) == 2
