@@ -28,7 +28,7 @@ import numpy as np
 from bench.objects import DEFAULT_DENSITY_KG_M3, object_mass, object_sources
 from bench.report import write_results
 from robot.events import Event, GraspOutcome, PhaseChanged
-from robot.grasping import GraspConfig, generate_candidates, select_grasp_pair
+from robot.grasping import GraspConfig, NoGraspError, generate_candidates, select_grasp_pair
 from robot.grasping.selection import pair_costs, score_individual
 from robot.perception import observe_stage, support_points
 from robot.pointcloud import voxel_downsample
@@ -62,10 +62,14 @@ def planning_figures(name: str, source: str, cfg: GraspConfig, repeats: int = 5)
     n_eval = 0
     n_valid = 0
     many = None
+    pair_error = ""
     for _ in range(repeats):
         t = time.perf_counter()
         cands = generate_candidates(cloud, cfg, obstacles=obstacles)
-        select_grasp_pair(cloud, cfg, candidates=cands)
+        try:
+            select_grasp_pair(cloud, cfg, candidates=cands)
+        except NoGraspError as exc:  # reported, not fatal: the loop figures say what happened next
+            pair_error = str(exc)
         plan.append((time.perf_counter() - t) * 1e3)
         n_eval = cands.n_generated
         if many is None:  # the pair-selection figure needs >= 500 valid candidates: use every origin
@@ -73,6 +77,8 @@ def planning_figures(name: str, source: str, cfg: GraspConfig, repeats: int = 5)
         scored = score_individual(many, cloud, cfg)
         index = scored.order()[:500]
         n_valid = len(index)
+        if n_valid < 2:
+            continue
         t = time.perf_counter()
         mats = pair_costs(scored, index, cloud.points, cfg)
         total = np.where(np.tri(len(index), dtype=bool), np.inf, mats["total"])
@@ -83,7 +89,8 @@ def planning_figures(name: str, source: str, cfg: GraspConfig, repeats: int = 5)
         "candidates_evaluated": int(n_eval),
         "plan_ms": statistics.median(plan),
         "pair_candidates": int(n_valid),
-        "pair_select_ms": statistics.median(pair_ms),
+        "pair_select_ms": statistics.median(pair_ms) if pair_ms else float("nan"),
+        "planning_error": pair_error,
     }
 
 
