@@ -70,6 +70,8 @@ class ProcedureConfig:
     """Camera over the input bin."""
     display_camera: str = "scan"
     """Camera that records the displays."""
+    display_distance_m: float = 0.57
+    """The object is shown this far along the display camera's optical axis (m)."""
     capture_hz: float = 30.0
     """Capture rate during a display (Hz of cell time)."""
     grasp_force_n: float = 40.0

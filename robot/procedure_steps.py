@@ -363,7 +363,8 @@ class Steps:
 
     def display_point(self) -> tuple[float, float, float]:
         cam = self.cell.cameras()[self.config.display_camera]
-        return tuple(cam.X_WC[:3, 3] + 0.57 * cam.X_WC[:3, 2])  # type: ignore[return-value]
+        d = self.config.display_distance_m
+        return tuple(cam.X_WC[:3, 3] + d * cam.X_WC[:3, 2])  # type: ignore[return-value]
 
     def display_grasp(
         self,
