@@ -55,6 +55,9 @@ class MotionPlannerConfig:
 
     planner: str = "RRTConnect"
     """OMPL geometric planner class name (``RRTConnect``, ``RRT``, ``BKPIECE1``, ``PRM``, ...)."""
+    seed: int | None = 0
+    """Seed of OMPL's random generator (set once per process, before the first plan), so a run
+    repeats exactly; None leaves OMPL's own random seed."""
     timeout_s: float = 2.0
     """Default planning time budget (s) when ``plan`` gets none."""
     simplify_time_s: float = 0.3
@@ -189,6 +192,7 @@ class MotionPlanner:
         self.lever_arms_m: Array = np.cumsum(links[::-1])[::-1] + self.config.tool_extent_m
         """(n,) upper bound (m) of the distance of any distal robot point from each joint."""
         ou.setLogLevel(ou.LOG_WARN)
+        _seed_ompl(self.config.seed)
 
     def set_scene_qpos(self, qpos: ArrayLike) -> None:
         """Tell IK and the checker where the non-arm DOFs are now ((nq,) model qpos: objects, fingers)."""
@@ -361,6 +365,18 @@ class MotionPlanner:
         h = as_held(held)
         q_goal = self.kinematics.ik(X_WF_goal, q_start, collision_free=lambda q: self.checker.is_free(q, h))
         return self.timed(self.plan(q_start, q_goal, h, timeout_s), h)
+
+
+_OMPL_SEEDED = False
+
+
+def _seed_ompl(seed: int | None) -> None:
+    """OMPL takes its seed once, before it creates its first random generator."""
+    global _OMPL_SEEDED
+    if seed is None or _OMPL_SEEDED:
+        return
+    ou.RNG.setSeed(int(seed))
+    _OMPL_SEEDED = True
 
 
 def _bisection_order(n: int) -> list[int]:

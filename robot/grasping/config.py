@@ -71,9 +71,10 @@ class GraspConfig:
     """w_alignment of (4.3), Method 1: large so PCA alignment dominates the other terms."""
 
     # --- Method 2 filters (4.10 - 4.13) and pair costs (4.14 - 4.16) ---
-    tau_enclosed: float = 0.05
-    """(4.10): |C| / |P| >= tau_enclosed. The public code's 0.1 assumed ~100 mm-deep fingers; ours
-    are 70 mm, and at 0.1 no grasp of the YCB cracker box (16 x 21 x 6 cm) passes."""
+    tau_enclosed: float = 0.1
+    """(4.10): |C| / |P| >= tau_enclosed (public code: 0.1). It assumed ~100 mm-deep fingers; with
+    our 70 mm ones no grasp of the YCB cracker box (16 x 21 x 6 cm) passes at 0.1 (0.05 does, but
+    changes the loop's choices: retune with the loop tests)."""
     tau_normals: float = 0.9
     """(4.11): a closing-region point is "good" when |n . G_y| > tau_normals (public code: 0.9)."""
     tau_all_aligned: float = 0.01
