@@ -55,9 +55,9 @@ class MotionPlannerConfig:
 
     planner: str = "RRTConnect"
     """OMPL geometric planner class name (``RRTConnect``, ``RRT``, ``BKPIECE1``, ``PRM``, ...)."""
-    seed: int | None = 0
+    seed: int | None = 1
     """Seed of OMPL's random generator (set once per process, before the first plan), so a run
-    repeats exactly; None leaves OMPL's own random seed."""
+    repeats exactly; None leaves OMPL's own random seed. OMPL refuses 0."""
     timeout_s: float = 2.0
     """Default planning time budget (s) when ``plan`` gets none."""
     simplify_time_s: float = 0.3
