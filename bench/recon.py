@@ -178,7 +178,7 @@ def write_initial_observation(cfg: Any, dataset_dir: Path) -> int:
     estimate stands for. Points: back-projected depth inside the stage top's footprint (less its
     rim) above the top, no ground-truth segmentation. Returns the number of points.
     """
-    from recon.tracking import INITIAL_OBSERVATION
+    from recon.dataset import write_initial_observation
     from robot.sim.scripted_capture import ScriptedCapture
 
     cap = ScriptedCapture(cfg)
@@ -205,12 +205,7 @@ def write_initial_observation(cfg: Any, dataset_dir: Path) -> int:
             pts.append(p[ok])
             cols.append(f.rgb[vs[ok], us[ok]])
         P = np.concatenate(pts).astype(np.float32)
-        np.savez_compressed(
-            dataset_dir / INITIAL_OBSERVATION,
-            points_W=P,
-            colors=np.concatenate(cols).astype(np.uint8),
-            X_WO_estimate=np.asarray(cap.X_WO_placed, dtype=np.float64),
-        )
+        write_initial_observation(dataset_dir, P, np.concatenate(cols), cap.X_WO_placed)
         return len(P)
     finally:
         cap.close()

@@ -7,6 +7,8 @@ Layout::
     rgb/000000.png     HxWx3 uint8 RGB
     depth/000000.png   uint16 depth in millimetres (0 = invalid)
     frames.jsonl       one JSON object per frame (time, q, X_WG, gripper width, grasp, phase)
+    initial_observation.npz   optional: the object on the stage before grasp 0 (points_W, colors,
+                       X_WO_estimate), the observation grasp 0's X_GO estimate came from
     masks/ gripper_masks/ ob_in_cam/      written by recon
     ground_truth/      simulator only: ob_in_world/000000.txt, masks/, gripper_masks/
 
@@ -37,6 +39,55 @@ from robot.errors import DatasetError
 
 SCHEMA_VERSION = 1
 """Version of the on-disk layout written by this module."""
+
+INITIAL_OBSERVATION = "initial_observation.npz"
+"""Optional file in a dataset's root: the object's observation before grasp 0."""
+
+
+def write_initial_observation(
+    folder: Path | str, points_W: NDArray[Any], colors: NDArray[Any], X_WO_estimate: NDArray[Any]
+) -> Path:
+    """Write ``initial_observation.npz`` into ``folder``: the object as the cell saw it before
+    grasp 0, in W (metres), with its colours (uint8) and ``X_WO_estimate``, the 4x4 pose the
+    estimate gave the object then (so that grasp 0's ``X_GO_estimate = X_WG^-1 X_WO_estimate``)."""
+    P = np.asarray(points_W, dtype=np.float32)
+    C = np.asarray(colors)
+    X = np.asarray(X_WO_estimate, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3 or C.shape != P.shape or X.shape != (4, 4):
+        raise DatasetError(
+            f"initial observation: expected points_W (N, 3), colors (N, 3) and a 4x4 X_WO_estimate, "
+            f"got {P.shape}, {C.shape}, {X.shape}"
+        )
+    path = Path(folder) / INITIAL_OBSERVATION
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, points_W=P, colors=C.astype(np.uint8), X_WO_estimate=X)
+    tmp.replace(path)
+    return path
+
+
+def read_initial_observation(
+    folder: Path | str,
+) -> tuple[NDArray[np.float64], NDArray[np.uint8], NDArray[np.float64]] | None:
+    """``(points_W, colors, X_WO_estimate)`` from ``folder/initial_observation.npz`` (finite points
+    only), or None when the dataset has none; a file that cannot be read is a DatasetError naming it."""
+    path = Path(folder) / INITIAL_OBSERVATION
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as z:
+            P, C, X = (np.asarray(z[k]) for k in ("points_W", "colors", "X_WO_estimate"))
+    except (OSError, KeyError, ValueError) as exc:
+        raise DatasetError(f"{path}: not a readable initial observation ({exc})") from exc
+    if (
+        P.ndim != 2
+        or P.shape[1] != 3
+        or C.shape != P.shape
+        or X.shape != (4, 4)
+        or not np.all(np.isfinite(X))
+    ):
+        raise DatasetError(f"{path}: expected points_W (N, 3), colors (N, 3) and a finite 4x4 X_WO_estimate")
+    ok = np.all(np.isfinite(P), axis=1)
+    return P[ok].astype(np.float64), C[ok].astype(np.uint8), X.astype(np.float64)
 
 
 def _frame_name(index: int, ext: str) -> str:
@@ -238,6 +289,14 @@ class ScanDatasetWriter:
         self._pending = [f for f in self._pending if not f.done() or f.exception() is not None]
         self.n_frames += 1
         return i
+
+    def set_initial_observation(
+        self, points_W: NDArray[Any], colors: NDArray[Any], X_WO_estimate: NDArray[Any]
+    ) -> None:
+        """Store the object's observation before grasp 0 (see :func:`write_initial_observation`)."""
+        if self._closed:
+            raise DatasetError(f"{self.root}: writer already closed")
+        write_initial_observation(self.stage, points_W, colors, X_WO_estimate)
 
     def close(self) -> Path:
         """Finish writing, mark complete and move the folder into place. Returns the dataset root."""

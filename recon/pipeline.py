@@ -34,12 +34,12 @@ from PIL import Image
 
 from recon.backends import BACKENDS, FusionInput
 from recon.backends.tsdf import TSDFConfig
-from recon.dataset import ScanDataset, read_matrix, write_matrix
+from recon.dataset import INITIAL_OBSERVATION, ScanDataset, read_matrix, write_matrix
 from recon.mesh import MeshConfig, build_mesh, load_mesh
 from recon.prompts import Prompt, segment_with_prompts
 from recon.segmentation import Segmenter, SegmenterConfig, gripper_volume_O
 from recon.texture import TextureConfig, bake, write_visual
-from recon.tracking import INITIAL_OBSERVATION, Tracker, TrackerConfig, has_kinematics
+from recon.tracking import Tracker, TrackerConfig, has_kinematics
 from robot.errors import DatasetError
 from robot.transforms import invert
 

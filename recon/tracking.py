@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from recon.dataset import read_initial_observation
 from robot.errors import DatasetError
 from robot.transforms import invert, pose_error, transform_points
 
@@ -419,35 +420,14 @@ def align_grasps(
     return corr, info
 
 
-INITIAL_OBSERVATION = "initial_observation.npz"
-"""File in a dataset's root with the object's observation before grasp 0 (see :func:`initial_observation`)."""
-
-
 def initial_observation(dataset: Any) -> tuple[F64, NDArray[np.uint8]] | None:
-    """The object's initial observation in the frame O of grasp 0's estimate, or None.
-
-    ``initial_observation.npz`` holds ``points_W`` (N, 3, m), ``colors`` (N, 3, uint8) and
-    ``X_WO_estimate`` (4x4: the pose the estimate gave the object then, so that
-    ``X_GO_estimate = X_WG^-1 X_WO_estimate``); returns the points in O and their colours.
-    """
-    path = dataset.root / INITIAL_OBSERVATION
-    if not path.is_file():
+    """The object's initial observation (:func:`recon.dataset.read_initial_observation`) in the
+    frame O of grasp 0's estimate, or None: returns the points in O and their colours."""
+    init = read_initial_observation(dataset.root)
+    if init is None:
         return None
-    try:
-        with np.load(path) as z:
-            P, C, X = (np.asarray(z[k]) for k in ("points_W", "colors", "X_WO_estimate"))
-    except (OSError, KeyError, ValueError) as exc:
-        raise DatasetError(f"{path}: not a readable initial observation ({exc})") from exc
-    if (
-        P.ndim != 2
-        or P.shape[1] != 3
-        or C.shape != P.shape
-        or X.shape != (4, 4)
-        or not np.all(np.isfinite(X))
-    ):
-        raise DatasetError(f"{path}: expected points_W (N, 3), colors (N, 3) and a finite 4x4 X_WO_estimate")
-    ok = np.all(np.isfinite(P), axis=1)
-    return transform_points(invert(X), P[ok].astype(np.float64)), C[ok].astype(np.uint8)
+    P, C, X = init
+    return transform_points(invert(X), P), C
 
 
 def _partial_model(

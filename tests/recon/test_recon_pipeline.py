@@ -159,8 +159,8 @@ def test_initial_observation_re_estimates_the_grasp_offset(
     scan_dir: Path, recon_run: ReconResult, tmp_path: Path
 ) -> None:
     """An initial observation in the true object frame brings the shifted X_GO estimate back."""
+    from recon.dataset import INITIAL_OBSERVATION, write_initial_observation
     from recon.tracking import (
-        INITIAL_OBSERVATION,
         TrackerConfig,
         _masked_points,
         align_to_initial,
@@ -187,11 +187,8 @@ def test_initial_observation_re_estimates_the_grasp_offset(
     assert align_to_initial(ds, masks, TrackerConfig()) == (None, {})
     true = [invert(r.X_WG_array) @ src.gt_X_WO(i) for i, r in enumerate(src.records)]
     before = np.mean([pose_error(X_GO_est, t)[0] for t in true])
-    np.savez(
-        ds.root / INITIAL_OBSERVATION,
-        points_W=transform_points(X_WO_est, np.concatenate(P)),
-        colors=np.concatenate(C),
-        X_WO_estimate=X_WO_est,
+    write_initial_observation(
+        ds.root, transform_points(X_WO_est, np.concatenate(P)), np.concatenate(C), X_WO_est
     )
     C0, info = align_to_initial(ds, masks, TrackerConfig())
     assert C0 is not None and info["applied"]
