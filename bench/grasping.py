@@ -133,10 +133,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=Path("bench/results/grasping_scans"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-loop", action="store_true", help="planning timings only")
+    ap.add_argument("--only", default="", help="comma-separated object names (default: all)")
     args = ap.parse_args(argv)
     cfg = GraspConfig()
     rows: list[dict[str, Any]] = []
-    for name, source in object_sources(args.objects):
+    sources = object_sources(args.objects)
+    only = [s for s in args.only.split(",") if s]
+    unknown = sorted(set(only) - {n for n, _ in sources})
+    if unknown:
+        ap.error(f"unknown object(s) {unknown}; known: {[n for n, _ in sources]}")
+    for name, source in sources:
+        if only and name not in only:
+            continue
         row: dict[str, Any] = {"object": name, **planning_figures(name, source, cfg)}
         if not args.no_loop:
             row.update(loop_figures(name, source, args.out, args.seed))

@@ -41,6 +41,7 @@ from robot.grasping import (
     CandidateSet,
     FeasibleFn,
     GraspConfig,
+    GraspPair,
     NoGraspError,
     ScoredGrasps,
     generate_candidates,
@@ -113,10 +114,20 @@ class ProcedureConfig:
     """Display-grasp candidates checked for feasibility, best first."""
     feasible_pool: int = 80
     """Feasible candidates collected before the pair is chosen among them."""
+    pair_max_abs_dot: float = 0.2
+    """When the pool's pair has |x_1 . x_2| above this, pairs within it are searched among all
+    filtered candidates (lazy feasibility in pair-cost order) and the best feasible one is used."""
+    perpendicular_checks: int = 150
+    """Most extra feasibility checks that search may make."""
     regrasp: RegraspConfig = field(default_factory=RegraspConfig)
     """Uncertainty-based regrasps (Method 2.5) and the confidence map."""
     write_frames_to_events: bool = False
     """Attach images to FrameCaptured events (the console's live view)."""
+
+
+def _abs_dot(X_a: NDArray[np.float64], X_b: NDArray[np.float64]) -> float:
+    """|x_a . x_b| of two grasps' approach axes."""
+    return float(abs(X_a[:3, 0] @ X_b[:3, 0]))
 
 
 def centred_on_top(X_WG: NDArray[np.float64], top: PointCloud) -> NDArray[np.float64]:
@@ -381,9 +392,7 @@ class ScanProcedure:
         st.set_phase(name, "plan_pair")
         t = time.perf_counter()
         cloud = voxel_downsample(cloud, cfg.grasp_voxel_m)
-        cands = generate_candidates(
-            cloud, cfg.grasp, st.geometry, obstacles=support_points(self.layout, "stage")
-        )
+        cands = generate_candidates(cloud, cfg.grasp, st.geometry, obstacles=st.stage_obstacles())
         scored = score_individual(cands, cloud, cfg.grasp)
         t_plan = time.perf_counter() - t
         ok = st.feasible_display(X_WO, cloud)
@@ -406,7 +415,8 @@ class ScanProcedure:
                 )
             )
             return first, second
-        feasible, checked = self._pool(cands, scored, ok)
+        feasible, known = self._pool(cands, scored, ok)
+        checked = sum(1 for i in known if not reaches_around(cands.X_WG[i]))
         st.extra["feasibility_checks"] = checked
         st.extra["feasible_candidates"] = len(feasible)
         if len(feasible) < 2:
@@ -415,7 +425,10 @@ class ScanProcedure:
         pair = select_grasp_pair(cloud, cfg.grasp, st.geometry, candidates=cands.subset(np.array(feasible)))
         st.extra["pair_plan_ms"] = (t_plan + time.perf_counter() - t) * 1e3
         st.extra["candidates_evaluated"] = int(cands.n_generated)
-        st.extra["pair_abs_dot"] = float(abs(pair.first.X_WG[:3, 0] @ pair.second.X_WG[:3, 0]))
+        st.extra["pool_abs_dot"] = _abs_dot(pair.first.X_WG, pair.second.X_WG)
+        if st.extra["pool_abs_dot"] > cfg.pair_max_abs_dot:
+            pair = self._perpendicular_pair(cloud, cands, known, ok) or pair
+        st.extra["pair_abs_dot"] = _abs_dot(pair.first.X_WG, pair.second.X_WG)
         st.last_scored, st.last_cloud = scored, cloud
         st.emit_candidates(name, "display_pair", scored)
         self.sink(
@@ -496,27 +509,67 @@ class ScanProcedure:
         )
         return X[best]
 
-    def _pool(self, cands: CandidateSet, scored: ScoredGrasps, ok: FeasibleFn) -> tuple[list[int], int]:
-        """Feasible candidates in cost order, at most a quarter of the pool per approach direction."""
+    def _perpendicular_pair(
+        self, cloud: PointCloud, cands: CandidateSet, known: dict[int, bool], ok: FeasibleFn
+    ) -> GraspPair | None:
+        """The feasible pair of lowest (4.16) cost with |x_1 . x_2| <= ``pair_max_abs_dot`` among all
+        filtered candidates (feasibility checked lazily, the pool's results reused); None if none."""
+        st, cfg = self.steps, self.config
+        t = time.perf_counter()
+        calls = 0
+
+        def reachable(X: NDArray[np.float64]) -> bool:
+            nonlocal calls
+            calls += 1
+            return not reaches_around(X) and ok(X)
+
+        try:
+            pair = select_grasp_pair(
+                cloud,
+                cfg.grasp,
+                st.geometry,
+                feasible=reachable,
+                candidates=cands,
+                max_abs_dot=cfg.pair_max_abs_dot,
+                known=known,
+                max_checks=cfg.perpendicular_checks,
+            )
+        except NoGraspError as exc:
+            st.extra["perpendicular_search"] = f"none: {exc}"
+            pair = None
+        else:
+            st.extra["perpendicular_search"] = "found"
+        st.extra["perpendicular_checks"] = calls
+        st.extra["perpendicular_ms"] = (time.perf_counter() - t) * 1e3
+        return pair
+
+    def _pool(
+        self, cands: CandidateSet, scored: ScoredGrasps, ok: FeasibleFn
+    ) -> tuple[list[int], dict[int, bool]]:
+        """Feasible candidates in cost order, at most a quarter of the pool per approach direction,
+        and the feasibility of every candidate checked (by index)."""
         cfg = self.config
         feasible: list[int] = []
-        checked = 0
+        known: dict[int, bool] = {}
         per_direction: dict[int, int] = {}
         quota = max(cfg.feasible_pool // 4, 2)
+        checked = 0
         for i in scored.order():
             if checked >= cfg.max_feasibility_checks or len(feasible) >= cfg.feasible_pool:
                 break
             X = cands.X_WG[i]
             if reaches_around(X):
+                known[int(i)] = False
                 continue
             d = approach_bucket(X)
             if per_direction.get(d, 0) >= quota:  # enough of this approach direction: diversify
                 continue
             checked += 1
-            if ok(X):
+            known[int(i)] = bool(ok(X))
+            if known[int(i)]:
                 feasible.append(int(i))
                 per_direction[d] = per_direction.get(d, 0) + 1
-        return feasible, checked
+        return feasible, known
 
     def _feasible_pool(
         self, cloud: PointCloud, X_WO: NDArray[np.float64]
@@ -524,9 +577,7 @@ class ScanProcedure:
         """Candidates on ``cloud``, their Method 2 scores, and the feasible pool."""
         st, cfg = self.steps, self.config
         cloud = voxel_downsample(cloud, cfg.grasp_voxel_m)
-        cands = generate_candidates(
-            cloud, cfg.grasp, st.geometry, obstacles=support_points(self.layout, "stage")
-        )
+        cands = generate_candidates(cloud, cfg.grasp, st.geometry, obstacles=st.stage_obstacles())
         scored = score_individual(cands, cloud, cfg.grasp)
         feasible, _ = self._pool(cands, scored, st.feasible_display(X_WO, cloud))
         return cands, scored, feasible

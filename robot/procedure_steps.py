@@ -275,6 +275,30 @@ class Steps:
         inside = np.all((q >= lo) & (q <= hi), axis=1)
         return float(np.ptp(q[inside, 1])) if np.any(inside) else 0.0
 
+    def stage_obstacles(self, spacing_m: float = 0.008) -> NDArray[np.float64]:
+        """Points of the stage (top and rim) that grasp candidates back off from, raised by the
+        planner's collision margin: a candidate backed off the true surface by the grasp clearance
+        only would be in collision for the planner (fingertips within its margin of the stage).
+
+        Sampled finer than a finger is thick (12 mm) over the top and the whole rim: a coarser grid
+        lets a finger pass between its points and land on the stage."""
+        lay = self.layout
+        cx, cy = lay.stage_center_xy_m
+        sx, sy, _ = lay.stage_size_m
+        top = lay.stage_top_z_m
+        rim_h, rim_t = lay.stage_rim_m
+        hx, hy = sx / 2 + 0.01, sy / 2 + 0.01
+        nx, ny = int(np.ceil(2 * hx / spacing_m)) + 1, int(np.ceil(2 * hy / spacing_m)) + 1
+        gx, gy = np.meshgrid(np.linspace(-hx, hx, nx), np.linspace(-hy, hy, ny), indexing="ij")
+        on = (np.abs(gx) <= sx / 2 + 1e-9) & (np.abs(gy) <= sy / 2 + 1e-9)
+        rim = on & ((np.abs(gx) >= sx / 2 - rim_t - 1e-9) | (np.abs(gy) >= sy / 2 - rim_t - 1e-9))
+        z = np.where(rim, top + rim_h, top)
+        grid = np.stack([gx.ravel() + cx, gy.ravel() + cy, z.ravel()], axis=1)
+        raise_m = (
+            max(self.planner.checker.config.margin_m - self.config.grasp.contact_clearance_m, 0.0) + 0.001
+        )
+        return np.vstack([support_points(lay, "stage"), grid]) + np.array([0.0, 0.0, raise_m])
+
     def bin_lift_m(self) -> float:
         """Lift out of the bin: the object's bottom clears the wall tops by 3 cm."""
         return max(self.config.lift_m, float(self.layout.bin_inner_size_m[2]) + 0.03)
@@ -645,11 +669,15 @@ class Steps:
         """Stable grasp (4.5.1) from the stage, carry to the output bin, release."""
         self.set_phase(name, "to_output_bin")
         cloud = voxel_downsample(cloud, self.config.grasp_voxel_m)
-        cands = generate_candidates(
-            cloud, self.config.grasp, self.geometry, obstacles=support_points(self.layout, "stage")
-        )
+        obstacles = self.stage_obstacles()
+        cands = generate_candidates(cloud, self.config.grasp, self.geometry, obstacles=obstacles)
         sel = select_stable_grasp(
-            cloud, self.config.grasp, self.geometry, feasible=self.feasible_pick(), candidates=cands
+            cloud,
+            self.config.grasp,
+            self.geometry,
+            feasible=self.feasible_pick(),
+            candidates=cands,
+            obstacles=obstacles,
         )
         self.sink(GraspsChosen(name, self.cell.time_s(), "stable", [sel.grasp.X_WG], [sel.grasp.cost]))
         if not self.pick(name, sel.grasp.X_WG, "stable"):

@@ -91,9 +91,9 @@ class GraspPair:
 class _Feasibility:
     """Cached, budgeted wrapper of the feasibility callback."""
 
-    def __init__(self, fn: FeasibleFn | None, budget: int) -> None:
+    def __init__(self, fn: FeasibleFn | None, budget: int, known: dict[int, bool] | None = None) -> None:
         self.fn, self.budget, self.calls = fn, budget, 0
-        self.cache: dict[int, bool] = {}
+        self.cache: dict[int, bool] = dict(known or {})
 
     def exhausted(self) -> bool:
         return self.fn is not None and self.calls >= self.budget
@@ -222,9 +222,17 @@ def select_grasp_pair(
     gripper: GripperGeometry = WSG50,
     feasible: FeasibleFn | None = None,
     candidates: CandidateSet | None = None,
+    max_abs_dot: float | None = None,
+    known: dict[int, bool] | None = None,
+    max_checks: int | None = None,
 ) -> GraspPair:
     """Method 2 (4.3.2): over the best ``max_pair_candidates`` filtered candidates, the feasible pair
-    of lowest (4.16) cost; the more vertical grasp goes second (4.5.2)."""
+    of lowest (4.16) cost; the more vertical grasp goes second (4.5.2).
+
+    Feasibility is checked lazily, pairs in (4.16) order, each candidate at most once and at most
+    ``max_checks`` (default ``cfg.max_feasibility_checks``) times. ``max_abs_dot`` keeps only pairs
+    whose approach axes satisfy |x_i . x_j| <= it; ``known`` seeds the feasibility of candidate
+    indices already checked by the caller (those cost no call)."""
     cfg = cfg or GraspConfig()
     cands = candidates if candidates is not None else generate_candidates(cloud, cfg, gripper)
     scored = score_individual(cands, cloud, cfg)
@@ -233,8 +241,15 @@ def select_grasp_pair(
     if n < 2:
         raise NoGraspError(f"only {n} candidate(s) pass the Method 2 filters")
     mats = pair_costs(scored, index, cloud.points, cfg)
-    flat = np.where(np.tri(n, dtype=bool), np.inf, mats["total"]).ravel()  # unordered: i < j
-    check = _Feasibility(feasible, cfg.max_feasibility_checks)
+    keep = ~np.tri(n, dtype=bool)  # unordered: i < j
+    if max_abs_dot is not None:
+        x = cands.x_axes[index]
+        keep &= np.abs(x @ x.T) <= max_abs_dot
+    if known:
+        ok_known = np.array([known.get(int(i), True) for i in index])
+        keep &= ok_known[:, None] & ok_known[None, :]  # a pair with a known-infeasible member is out
+    flat = np.where(keep, mats["total"], np.inf).ravel()
+    check = _Feasibility(feasible, cfg.max_feasibility_checks if max_checks is None else max_checks, known)
     batch = min(64, n * (n - 1) // 2)
     while batch > 0:
         part = np.argpartition(flat, batch - 1)[:batch]
@@ -262,7 +277,8 @@ def select_grasp_pair(
                 batch = 0
                 break
         flat[part] = np.inf
-    raise NoGraspError(f"no feasible pair among {n} candidates")
+    limit = "" if max_abs_dot is None else f" with |x_i . x_j| <= {max_abs_dot:g}"
+    raise NoGraspError(f"no feasible pair{limit} among {n} candidates ({check.calls} checked)")
 
 
 def select_display_grasps(
@@ -311,9 +327,11 @@ def centre_grasp(
     gripper: GripperGeometry = WSG50,
     clearance_m: float = 0.001,
     tol_m: float = 1e-4,
+    obstacles: FloatArray | None = None,
 ) -> FloatArray | None:
     """Shift a grasp along its y so both fingers are equally far from the nearest cloud surface
-    between them (4.5.1), re-backing-off along x after each shift. None if the region empties."""
+    between them (4.5.1), re-backing-off along x after each shift (from the cloud and the
+    ``obstacles`` the candidates were backed off from). None if the region empties."""
     X = np.asarray(X_WG, dtype=np.float64).copy()
     for _ in range(5):
         q = transform_points(invert(X), points)
@@ -324,7 +342,9 @@ def centre_grasp(
         if abs(shift) < tol_m:
             return X
         X = X @ make_pose(p=[0.0, shift, 0.0])
-        Xs, _, stats = evaluate_poses(X[None], points, normals, gripper=gripper, clearance_m=clearance_m)
+        Xs, _, stats = evaluate_poses(
+            X[None], points, normals, gripper=gripper, clearance_m=clearance_m, obstacles=obstacles
+        )
         if stats.n_closing[0] == 0:
             return None
         X = Xs[0]
@@ -337,9 +357,11 @@ def select_stable_grasp(
     gripper: GripperGeometry = WSG50,
     feasible: FeasibleFn | None = None,
     candidates: CandidateSet | None = None,
+    obstacles: FloatArray | None = None,
 ) -> GraspSelection:
     """Stable grasp (4.5.1: physical identification and bin placing): lowest hybrid antipodal cost
-    (4.8) among candidates passing (4.10-4.13), centred along y (:func:`centre_grasp`), feasible."""
+    (4.8) among candidates passing (4.10-4.13), centred along y (:func:`centre_grasp`, backed off
+    from the cloud and ``obstacles``, which should be those the candidates were made with), feasible."""
     cfg = cfg or GraspConfig()
     if cloud.normals is None:
         raise ValueError("select_stable_grasp needs a cloud with normals")
@@ -347,6 +369,6 @@ def select_stable_grasp(
     pts, nrm = cloud.points, cloud.normals
 
     def refine(X: FloatArray) -> FloatArray | None:
-        return centre_grasp(X, pts, nrm, gripper, cfg.contact_clearance_m)
+        return centre_grasp(X, pts, nrm, gripper, cfg.contact_clearance_m, obstacles=obstacles)
 
     return _first_feasible(score_stable(cands, cfg), cfg, feasible, refine)
