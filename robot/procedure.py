@@ -349,7 +349,8 @@ class ScanProcedure:
                         f"{st.geometry.max_opening_m * 1e3:.0f} mm, and no rim or handle grasp was found"
                     ) from exc
                 raise
-            X_pick = centred_on_top(sel.grasp.X_WG, top)
+            # a rim grasp stays on the rim: centred on a hollow object it would close on nothing
+            X_pick = sel.grasp.X_WG if too_wide else centred_on_top(sel.grasp.X_WG, top)
             if not np.allclose(X_pick, sel.grasp.X_WG) and not st.feasible_pick(
                 exclude=bad, lift_m=st.bin_lift_m()
             )(X_pick):
