@@ -47,8 +47,9 @@ class ArmPlannerConfig:
     """Fraction of the joint limits used for free-space moves."""
     held_speed_scale: float = 0.35
     """Fraction of the joint limits used for free-space moves carrying an object (less slip)."""
-    line_speed_scale: float = 0.15
-    """Fraction of the joint limits used for straight approach / lift / retreat lines."""
+    line_speed_scale: float = 0.25
+    """Fraction of the joint limits used for straight approach / lift / retreat lines (0.15 before:
+    ~17 lines per object made up ~20 s of the collection time; 0.25 keeps every grasp held)."""
     sweep_speed_rad_s: float = 1.5
     """Peak wrist speed of the display sweep."""
     sweep_angles_rad: tuple[float, ...] = DISPLAY_WRIST_ANGLES_RAD

@@ -23,6 +23,7 @@ Sub-steps (motions, display, placing) are in :mod:`robot.procedure_steps`.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -99,10 +100,11 @@ class ProcedureConfig:
     grasp_voxel_m: float = 0.006
     """Voxel size of the cloud grasp candidates are evaluated against (coarser than the observed
     cloud, which the confidence map and registration use at full resolution)."""
-    max_grasp_span_m: float = 1.0
+    max_grasp_span_m: float = 0.096
     """Display grasps whose pads would touch the cloud farther apart than this (m) are not used: near
-    the 110 mm stroke the pads meet only the object's edges and it slips out (l_block, 94 mm). Off by
-    default (1 m): 0.092 changed the box's display pair enough that the box + can loop regressed."""
+    the 110 mm stroke the pads meet only the object's edges and it turns in the fingers (the l_block
+    held across its 100 mm length turned during the display and fell in the next one). 0.092 once
+    changed the box's (90 mm) display pair enough that the box + can loop regressed."""
     off_centre_grasp_m: float = 0.02
     """A grasp whose centre lies farther than this (m, horizontally) from the object's centre holds
     it off-centre (a rim, a handle): the stage place and Alg. 3's turn use the object's centre."""
@@ -119,6 +121,9 @@ class ProcedureConfig:
     filtered candidates (lazy feasibility in pair-cost order) and the best feasible one is used."""
     perpendicular_checks: int = 150
     """Most extra feasibility checks that search may make."""
+    perpendicular_candidates: int = 1500
+    """That search pairs the best-ranked this many filtered candidates (more than Method 2's
+    ``max_pair_candidates``: the perpendicular feasible ones may rank low individually)."""
     regrasp: RegraspConfig = field(default_factory=RegraspConfig)
     """Uncertainty-based regrasps (Method 2.5) and the confidence map."""
     write_frames_to_events: bool = False
@@ -527,7 +532,7 @@ class ScanProcedure:
         try:
             pair = select_grasp_pair(
                 cloud,
-                cfg.grasp,
+                dataclasses.replace(cfg.grasp, max_pair_candidates=cfg.perpendicular_candidates),
                 st.geometry,
                 feasible=reachable,
                 candidates=cands,
