@@ -315,3 +315,46 @@ def test_bin_pick_grasp_points_down_along_principal_axis() -> None:
     assert -X[2, 0] > 0.95  # approach straight down
     assert abs(X[:3, 2] @ axis) > 0.95  # pads along the long axis: fingers close across it
     assert not gripper_collides(X, scene.points)
+
+
+def test_pair_search_limits_abs_dot_and_reuses_known_feasibility(box: PointCloud) -> None:
+    cands = generate_candidates(box, FAST)
+    best = select_grasp_pair(box, FAST, candidates=cands)
+    known = {best.first.index: False, best.second.index: True}
+    calls: list[np.ndarray] = []
+
+    def feasible(X: np.ndarray) -> bool:
+        calls.append(X)
+        return True
+
+    pair = select_grasp_pair(
+        box, FAST, feasible=feasible, candidates=cands, max_abs_dot=0.05, known=known, max_checks=50
+    )
+    assert abs(pair.first.X_WG[:3, 0] @ pair.second.X_WG[:3, 0]) <= 0.05
+    assert best.first.index not in (pair.first.index, pair.second.index)  # known infeasible
+    for i in known:  # known candidates cost no call
+        assert not any(np.allclose(X, cands.X_WG[i]) for X in calls)
+    with pytest.raises(NoGraspError, match="checked"):
+        select_grasp_pair(
+            box, FAST, feasible=lambda X: False, candidates=cands, max_abs_dot=0.05, max_checks=5
+        )
+
+
+def test_stable_grasp_keeps_clear_of_the_support() -> None:
+    # A flat 9 x 6 x 4 cm block on a table: fingers (70 mm) are longer than it is tall, so a top
+    # grasp re-backed-off (centred) against the block alone would push its fingertips into the table.
+    block = box_cloud((0.09, 0.06, 0.04), 0.004, make_pose(p=[0.0, 0.0, 0.02]))
+    block = block.select(block.points[:, 2] > 1e-3)  # the bottom face is not seen
+    g = np.arange(-0.12, 0.12 + 1e-9, 0.005)
+    gx, gy = np.meshgrid(g, g, indexing="ij")
+    table = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
+    cands = generate_candidates(block, FAST, obstacles=table)
+    top = replace(FAST, max_feasibility_checks=400)
+
+    def from_above(X: np.ndarray) -> bool:
+        return bool(X[2, 0] < -0.9)
+
+    sel = select_stable_grasp(block, top, feasible=from_above, candidates=cands, obstacles=table)
+    assert not gripper_collides(sel.grasp.X_WG, table)
+    unaware = select_stable_grasp(block, top, feasible=from_above, candidates=cands)
+    assert gripper_collides(unaware.grasp.X_WG, table)  # what the obstacles prevent
