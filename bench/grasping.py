@@ -27,11 +27,13 @@ import numpy as np
 
 from bench.objects import DEFAULT_DENSITY_KG_M3, object_mass, object_sources
 from bench.report import write_results
+from robot.collision import CollisionConfig
 from robot.events import Event, GraspOutcome, PhaseChanged
 from robot.grasping import GraspConfig, NoGraspError, generate_candidates, select_grasp_pair
 from robot.grasping.selection import pair_costs, score_individual
-from robot.perception import observe_stage, support_points
+from robot.perception import observe_stage
 from robot.pointcloud import voxel_downsample
+from robot.procedure_steps import stage_obstacle_points
 from robot.sim.cell import SimCell
 from robot.sim.demo_objects import demo_object_names
 from robot.sim.objects import prepare_object
@@ -56,7 +58,8 @@ def planning_figures(name: str, source: str, cfg: GraspConfig, repeats: int = 5)
         cloud = observe_stage(cell, layout, ("scan", "stage_left", "stage_right"))
     finally:
         cell.close()
-    obstacles = support_points(layout, "stage")
+    # as the loop plans: the stage raised by the planner's margin (Steps.stage_obstacles)
+    obstacles = stage_obstacle_points(layout, CollisionConfig().margin_m - cfg.contact_clearance_m + 0.001)
     cloud = voxel_downsample(cloud, 0.006)  # as the loop plans on it (ProcedureConfig.grasp_voxel_m)
     plan, pair_ms = [], []
     n_eval = 0

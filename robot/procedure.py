@@ -608,6 +608,7 @@ class ScanProcedure:
         st = self.steps
         cloud = self._observe(name)
         st.to_output_bin(name, cloud)
+        st.set_phase(name, "finished")  # closes the output-bin phases' time in the breakdown
 
     def _clear_stage(self, name: str) -> bool:
         """After a failure, try to move whatever is on the stage to the output bin."""

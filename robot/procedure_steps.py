@@ -72,6 +72,30 @@ def half_turned(X_WG: NDArray[np.float64]) -> NDArray[np.float64]:
     return X_WG @ _HALF_TURN_X
 
 
+def stage_obstacle_points(
+    layout: WorkspaceLayout, raise_m: float, spacing_m: float = 0.008
+) -> NDArray[np.float64]:
+    """Points of the stage (top and rim) that grasp candidates back off from, raised by ``raise_m``
+    (the planner's collision margin less the grasp clearance, plus 1 mm): a candidate backed off
+    the true surface by the grasp clearance only would be in collision for the planner (its
+    fingertips within the margin of the stage).
+
+    Sampled finer than a finger is thick (12 mm) over the top and the whole rim: a coarser grid
+    lets a finger pass between its points and land on the stage."""
+    cx, cy = layout.stage_center_xy_m
+    sx, sy, _ = layout.stage_size_m
+    top = layout.stage_top_z_m
+    rim_h, rim_t = layout.stage_rim_m
+    hx, hy = sx / 2 + 0.01, sy / 2 + 0.01
+    nx, ny = int(np.ceil(2 * hx / spacing_m)) + 1, int(np.ceil(2 * hy / spacing_m)) + 1
+    gx, gy = np.meshgrid(np.linspace(-hx, hx, nx), np.linspace(-hy, hy, ny), indexing="ij")
+    on = (np.abs(gx) <= sx / 2 + 1e-9) & (np.abs(gy) <= sy / 2 + 1e-9)
+    rim = on & ((np.abs(gx) >= sx / 2 - rim_t - 1e-9) | (np.abs(gy) >= sy / 2 - rim_t - 1e-9))
+    z = np.where(rim, top + rim_h, top)
+    grid = np.stack([gx.ravel() + cx, gy.ravel() + cy, z.ravel()], axis=1)
+    return np.vstack([support_points(layout, "stage"), grid]) + np.array([0.0, 0.0, max(raise_m, 0.0)])
+
+
 class Steps:
     """State and motions of one object's scan."""
 
@@ -275,29 +299,10 @@ class Steps:
         inside = np.all((q >= lo) & (q <= hi), axis=1)
         return float(np.ptp(q[inside, 1])) if np.any(inside) else 0.0
 
-    def stage_obstacles(self, spacing_m: float = 0.008) -> NDArray[np.float64]:
-        """Points of the stage (top and rim) that grasp candidates back off from, raised by the
-        planner's collision margin: a candidate backed off the true surface by the grasp clearance
-        only would be in collision for the planner (fingertips within its margin of the stage).
-
-        Sampled finer than a finger is thick (12 mm) over the top and the whole rim: a coarser grid
-        lets a finger pass between its points and land on the stage."""
-        lay = self.layout
-        cx, cy = lay.stage_center_xy_m
-        sx, sy, _ = lay.stage_size_m
-        top = lay.stage_top_z_m
-        rim_h, rim_t = lay.stage_rim_m
-        hx, hy = sx / 2 + 0.01, sy / 2 + 0.01
-        nx, ny = int(np.ceil(2 * hx / spacing_m)) + 1, int(np.ceil(2 * hy / spacing_m)) + 1
-        gx, gy = np.meshgrid(np.linspace(-hx, hx, nx), np.linspace(-hy, hy, ny), indexing="ij")
-        on = (np.abs(gx) <= sx / 2 + 1e-9) & (np.abs(gy) <= sy / 2 + 1e-9)
-        rim = on & ((np.abs(gx) >= sx / 2 - rim_t - 1e-9) | (np.abs(gy) >= sy / 2 - rim_t - 1e-9))
-        z = np.where(rim, top + rim_h, top)
-        grid = np.stack([gx.ravel() + cx, gy.ravel() + cy, z.ravel()], axis=1)
-        raise_m = (
-            max(self.planner.checker.config.margin_m - self.config.grasp.contact_clearance_m, 0.0) + 0.001
-        )
-        return np.vstack([support_points(lay, "stage"), grid]) + np.array([0.0, 0.0, raise_m])
+    def stage_obstacles(self) -> NDArray[np.float64]:
+        """:func:`stage_obstacle_points` raised by this planner's collision margin."""
+        margin = self.planner.checker.config.margin_m
+        return stage_obstacle_points(self.layout, margin - self.config.grasp.contact_clearance_m + 0.001)
 
     def bin_lift_m(self) -> float:
         """Lift out of the bin: the object's bottom clears the wall tops by 3 cm."""
