@@ -116,6 +116,9 @@ def loop_figures(name: str, source: str, out: Path, seed: int) -> dict[str, Any]
         "reason": r.reason if r else "",
         "final_location": next(iter(res.final_location.values()), ""),
         "pair_abs_dot": float(r.extra.get("pair_abs_dot", float("nan"))) if r else float("nan"),
+        # the pool's own pair, and what the perpendicular search (when it ran) found
+        "pool_abs_dot": float(r.extra.get("pool_abs_dot", float("nan"))) if r else float("nan"),
+        "perpendicular_search": str(r.extra.get("perpendicular_search", "not needed")) if r else "",
         "display_attempts": attempted,
         "displays_held": held,
         "grasp_success": held / attempted if attempted else 0.0,
