@@ -358,3 +358,24 @@ def test_stable_grasp_keeps_clear_of_the_support() -> None:
     assert not gripper_collides(sel.grasp.X_WG, table)
     unaware = select_stable_grasp(block, top, feasible=from_above, candidates=cands)
     assert gripper_collides(unaware.grasp.X_WG, table)  # what the obstacles prevent
+
+
+def test_stage_obstacles_cover_the_rim_and_leave_no_finger_sized_gap() -> None:
+    from robot.perception import WorkspaceLayout
+    from robot.procedure_steps import stage_obstacle_points
+
+    lay = WorkspaceLayout(
+        (0.55, 0.0), (0.16, 0.16, 0.12), (0.0, 0.5), (0.0, -0.5), (0.2, 0.3, 0.1), 0.02, (0.008, 0.006)
+    )
+    pts = stage_obstacle_points(lay, raise_m=0.005)
+    assert pts[:, 2].min() == pytest.approx(0.125)  # the top, raised
+    rim = pts[np.isclose(pts[:, 2], 0.12 + 0.008 + 0.005)]
+    d = rim[:, :2] - np.array([0.55, 0.0])
+    for axis in (0, 1):  # all four sides of the lip have points
+        assert np.any(d[:, axis] > 0.074) and np.any(d[:, axis] < -0.074)
+    # no hole a 12 mm finger could pass through anywhere on the top
+    probe = np.stack(np.meshgrid(np.linspace(0.47, 0.63, 41), np.linspace(-0.08, 0.08, 41)), -1).reshape(
+        -1, 2
+    )
+    gap = np.abs(probe[:, None, :] - pts[None, :, :2]).max(axis=2).min(axis=1)
+    assert gap.max() < WSG50.finger_thickness_m / 2
