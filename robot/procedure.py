@@ -45,6 +45,7 @@ from robot.grasping import (
     GraspPair,
     NoGraspError,
     ScoredGrasps,
+    closing_region_mask,
     generate_candidates,
     select_bin_pick_grasp,
     select_grasp_pair,
@@ -143,6 +144,12 @@ def centred_on_top(X_WG: NDArray[np.float64], top: PointCloud) -> NDArray[np.flo
     out = X_WG.copy()
     out[:2, 3] = top.points[:, :2].mean(axis=0)
     return out
+
+
+def _holds_fewer(X_new: NDArray[np.float64], X_old: NDArray[np.float64], points: NDArray[np.float64]) -> bool:
+    """Whether ``X_new`` has fewer than half the points of ``X_old`` in its closing region."""
+    n_old = int(closing_region_mask(X_old, points).sum())
+    return int(closing_region_mask(X_new, points).sum()) < 0.5 * n_old
 
 
 def approach_bucket(X_WG: NDArray[np.float64]) -> int:
@@ -354,8 +361,11 @@ class ScanProcedure:
                         f"{st.geometry.max_opening_m * 1e3:.0f} mm, and no rim or handle grasp was found"
                     ) from exc
                 raise
-            # a rim grasp stays on the rim: centred on a hollow object it would close on nothing
-            X_pick = sel.grasp.X_WG if too_wide else centred_on_top(sel.grasp.X_WG, top)
+            X_pick = centred_on_top(sel.grasp.X_WG, top)
+            if _holds_fewer(X_pick, sel.grasp.X_WG, top.points):
+                X_pick = (
+                    sel.grasp.X_WG
+                )  # a rim grasp stays on the rim: centred on a hollow object it closes on nothing
             if not np.allclose(X_pick, sel.grasp.X_WG) and not st.feasible_pick(
                 exclude=bad, lift_m=st.bin_lift_m()
             )(X_pick):
