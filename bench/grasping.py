@@ -27,11 +27,13 @@ import numpy as np
 
 from bench.objects import DEFAULT_DENSITY_KG_M3, object_mass, object_sources
 from bench.report import write_results
+from robot.collision import CollisionConfig
 from robot.events import Event, GraspOutcome, PhaseChanged
 from robot.grasping import GraspConfig, NoGraspError, generate_candidates, select_grasp_pair
 from robot.grasping.selection import pair_costs, score_individual
-from robot.perception import observe_stage, support_points
+from robot.perception import observe_stage
 from robot.pointcloud import voxel_downsample
+from robot.procedure_steps import stage_obstacle_points
 from robot.sim.cell import SimCell
 from robot.sim.demo_objects import demo_object_names
 from robot.sim.objects import prepare_object
@@ -56,7 +58,8 @@ def planning_figures(name: str, source: str, cfg: GraspConfig, repeats: int = 5)
         cloud = observe_stage(cell, layout, ("scan", "stage_left", "stage_right"))
     finally:
         cell.close()
-    obstacles = support_points(layout, "stage")
+    # as the loop plans: the stage raised by the planner's margin (Steps.stage_obstacles)
+    obstacles = stage_obstacle_points(layout, CollisionConfig().margin_m - cfg.contact_clearance_m + 0.001)
     cloud = voxel_downsample(cloud, 0.006)  # as the loop plans on it (ProcedureConfig.grasp_voxel_m)
     plan, pair_ms = [], []
     n_eval = 0
@@ -113,6 +116,9 @@ def loop_figures(name: str, source: str, out: Path, seed: int) -> dict[str, Any]
         "reason": r.reason if r else "",
         "final_location": next(iter(res.final_location.values()), ""),
         "pair_abs_dot": float(r.extra.get("pair_abs_dot", float("nan"))) if r else float("nan"),
+        # the pool's own pair, and what the perpendicular search (when it ran) found
+        "pool_abs_dot": float(r.extra.get("pool_abs_dot", float("nan"))) if r else float("nan"),
+        "perpendicular_search": str(r.extra.get("perpendicular_search", "not needed")) if r else "",
         "display_attempts": attempted,
         "displays_held": held,
         "grasp_success": held / attempted if attempted else 0.0,
@@ -133,10 +139,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=Path("bench/results/grasping_scans"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-loop", action="store_true", help="planning timings only")
+    ap.add_argument("--only", default="", help="comma-separated object names (default: all)")
     args = ap.parse_args(argv)
     cfg = GraspConfig()
     rows: list[dict[str, Any]] = []
-    for name, source in object_sources(args.objects):
+    sources = object_sources(args.objects)
+    only = [s for s in args.only.split(",") if s]
+    unknown = sorted(set(only) - {n for n, _ in sources})
+    if unknown:
+        ap.error(f"unknown object(s) {unknown}; known: {[n for n, _ in sources]}")
+    for name, source in sources:
+        if only and name not in only:
+            continue
         row: dict[str, Any] = {"object": name, **planning_figures(name, source, cfg)}
         if not args.no_loop:
             row.update(loop_figures(name, source, args.out, args.seed))

@@ -23,6 +23,7 @@ Sub-steps (motions, display, placing) are in :mod:`robot.procedure_steps`.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,8 +42,10 @@ from robot.grasping import (
     CandidateSet,
     FeasibleFn,
     GraspConfig,
+    GraspPair,
     NoGraspError,
     ScoredGrasps,
+    closing_region_mask,
     generate_candidates,
     select_bin_pick_grasp,
     select_grasp_pair,
@@ -98,10 +101,11 @@ class ProcedureConfig:
     grasp_voxel_m: float = 0.006
     """Voxel size of the cloud grasp candidates are evaluated against (coarser than the observed
     cloud, which the confidence map and registration use at full resolution)."""
-    max_grasp_span_m: float = 1.0
+    max_grasp_span_m: float = 0.096
     """Display grasps whose pads would touch the cloud farther apart than this (m) are not used: near
-    the 110 mm stroke the pads meet only the object's edges and it slips out (l_block, 94 mm). Off by
-    default (1 m): 0.092 changed the box's display pair enough that the box + can loop regressed."""
+    the 110 mm stroke the pads meet only the object's edges and it turns in the fingers (the l_block
+    held across its 100 mm length turned during the display and fell in the next one). 0.092 once
+    changed the box's (90 mm) display pair enough that the box + can loop regressed."""
     off_centre_grasp_m: float = 0.02
     """A grasp whose centre lies farther than this (m, horizontally) from the object's centre holds
     it off-centre (a rim, a handle): the stage place and Alg. 3's turn use the object's centre."""
@@ -113,10 +117,23 @@ class ProcedureConfig:
     """Display-grasp candidates checked for feasibility, best first."""
     feasible_pool: int = 80
     """Feasible candidates collected before the pair is chosen among them."""
+    pair_max_abs_dot: float = 0.2
+    """When the pool's pair has |x_1 . x_2| above this, pairs within it are searched among all
+    filtered candidates (lazy feasibility in pair-cost order) and the best feasible one is used."""
+    perpendicular_checks: int = 150
+    """Most extra feasibility checks that search may make."""
+    perpendicular_candidates: int = 1500
+    """That search pairs the best-ranked this many filtered candidates (more than Method 2's
+    ``max_pair_candidates``: the perpendicular feasible ones may rank low individually)."""
     regrasp: RegraspConfig = field(default_factory=RegraspConfig)
     """Uncertainty-based regrasps (Method 2.5) and the confidence map."""
     write_frames_to_events: bool = False
     """Attach images to FrameCaptured events (the console's live view)."""
+
+
+def _abs_dot(X_a: NDArray[np.float64], X_b: NDArray[np.float64]) -> float:
+    """|x_a . x_b| of two grasps' approach axes."""
+    return float(abs(X_a[:3, 0] @ X_b[:3, 0]))
 
 
 def centred_on_top(X_WG: NDArray[np.float64], top: PointCloud) -> NDArray[np.float64]:
@@ -127,6 +144,12 @@ def centred_on_top(X_WG: NDArray[np.float64], top: PointCloud) -> NDArray[np.flo
     out = X_WG.copy()
     out[:2, 3] = top.points[:, :2].mean(axis=0)
     return out
+
+
+def _holds_fewer(X_new: NDArray[np.float64], X_old: NDArray[np.float64], points: NDArray[np.float64]) -> bool:
+    """Whether ``X_new`` has fewer than half the points of ``X_old`` in its closing region."""
+    n_old = int(closing_region_mask(X_old, points).sum())
+    return int(closing_region_mask(X_new, points).sum()) < 0.5 * n_old
 
 
 def approach_bucket(X_WG: NDArray[np.float64]) -> int:
@@ -339,6 +362,10 @@ class ScanProcedure:
                     ) from exc
                 raise
             X_pick = centred_on_top(sel.grasp.X_WG, top)
+            if _holds_fewer(X_pick, sel.grasp.X_WG, top.points):
+                X_pick = (
+                    sel.grasp.X_WG
+                )  # a rim grasp stays on the rim: centred on a hollow object it closes on nothing
             if not np.allclose(X_pick, sel.grasp.X_WG) and not st.feasible_pick(
                 exclude=bad, lift_m=st.bin_lift_m()
             )(X_pick):
@@ -381,9 +408,7 @@ class ScanProcedure:
         st.set_phase(name, "plan_pair")
         t = time.perf_counter()
         cloud = voxel_downsample(cloud, cfg.grasp_voxel_m)
-        cands = generate_candidates(
-            cloud, cfg.grasp, st.geometry, obstacles=support_points(self.layout, "stage")
-        )
+        cands = generate_candidates(cloud, cfg.grasp, st.geometry, obstacles=st.stage_obstacles())
         scored = score_individual(cands, cloud, cfg.grasp)
         t_plan = time.perf_counter() - t
         ok = st.feasible_display(X_WO, cloud)
@@ -406,7 +431,8 @@ class ScanProcedure:
                 )
             )
             return first, second
-        feasible, checked = self._pool(cands, scored, ok)
+        feasible, known = self._pool(cands, scored, ok)
+        checked = sum(1 for i in known if not reaches_around(cands.X_WG[i]))
         st.extra["feasibility_checks"] = checked
         st.extra["feasible_candidates"] = len(feasible)
         if len(feasible) < 2:
@@ -415,7 +441,10 @@ class ScanProcedure:
         pair = select_grasp_pair(cloud, cfg.grasp, st.geometry, candidates=cands.subset(np.array(feasible)))
         st.extra["pair_plan_ms"] = (t_plan + time.perf_counter() - t) * 1e3
         st.extra["candidates_evaluated"] = int(cands.n_generated)
-        st.extra["pair_abs_dot"] = float(abs(pair.first.X_WG[:3, 0] @ pair.second.X_WG[:3, 0]))
+        st.extra["pool_abs_dot"] = _abs_dot(pair.first.X_WG, pair.second.X_WG)
+        if st.extra["pool_abs_dot"] > cfg.pair_max_abs_dot:
+            pair = self._perpendicular_pair(cloud, cands, known, ok) or pair
+        st.extra["pair_abs_dot"] = _abs_dot(pair.first.X_WG, pair.second.X_WG)
         st.last_scored, st.last_cloud = scored, cloud
         st.emit_candidates(name, "display_pair", scored)
         self.sink(
@@ -496,27 +525,67 @@ class ScanProcedure:
         )
         return X[best]
 
-    def _pool(self, cands: CandidateSet, scored: ScoredGrasps, ok: FeasibleFn) -> tuple[list[int], int]:
-        """Feasible candidates in cost order, at most a quarter of the pool per approach direction."""
+    def _perpendicular_pair(
+        self, cloud: PointCloud, cands: CandidateSet, known: dict[int, bool], ok: FeasibleFn
+    ) -> GraspPair | None:
+        """The feasible pair of lowest (4.16) cost with |x_1 . x_2| <= ``pair_max_abs_dot`` among all
+        filtered candidates (feasibility checked lazily, the pool's results reused); None if none."""
+        st, cfg = self.steps, self.config
+        t = time.perf_counter()
+        calls = 0
+
+        def reachable(X: NDArray[np.float64]) -> bool:
+            nonlocal calls
+            calls += 1
+            return not reaches_around(X) and ok(X)
+
+        try:
+            pair = select_grasp_pair(
+                cloud,
+                dataclasses.replace(cfg.grasp, max_pair_candidates=cfg.perpendicular_candidates),
+                st.geometry,
+                feasible=reachable,
+                candidates=cands,
+                max_abs_dot=cfg.pair_max_abs_dot,
+                known=known,
+                max_checks=cfg.perpendicular_checks,
+            )
+        except NoGraspError as exc:
+            st.extra["perpendicular_search"] = f"none: {exc}"
+            pair = None
+        else:
+            st.extra["perpendicular_search"] = "found"
+        st.extra["perpendicular_checks"] = calls
+        st.extra["perpendicular_ms"] = (time.perf_counter() - t) * 1e3
+        return pair
+
+    def _pool(
+        self, cands: CandidateSet, scored: ScoredGrasps, ok: FeasibleFn
+    ) -> tuple[list[int], dict[int, bool]]:
+        """Feasible candidates in cost order, at most a quarter of the pool per approach direction,
+        and the feasibility of every candidate checked (by index)."""
         cfg = self.config
         feasible: list[int] = []
-        checked = 0
+        known: dict[int, bool] = {}
         per_direction: dict[int, int] = {}
         quota = max(cfg.feasible_pool // 4, 2)
+        checked = 0
         for i in scored.order():
             if checked >= cfg.max_feasibility_checks or len(feasible) >= cfg.feasible_pool:
                 break
             X = cands.X_WG[i]
             if reaches_around(X):
+                known[int(i)] = False
                 continue
             d = approach_bucket(X)
             if per_direction.get(d, 0) >= quota:  # enough of this approach direction: diversify
                 continue
             checked += 1
-            if ok(X):
+            known[int(i)] = bool(ok(X))
+            if known[int(i)]:
                 feasible.append(int(i))
                 per_direction[d] = per_direction.get(d, 0) + 1
-        return feasible, checked
+        return feasible, known
 
     def _feasible_pool(
         self, cloud: PointCloud, X_WO: NDArray[np.float64]
@@ -524,9 +593,7 @@ class ScanProcedure:
         """Candidates on ``cloud``, their Method 2 scores, and the feasible pool."""
         st, cfg = self.steps, self.config
         cloud = voxel_downsample(cloud, cfg.grasp_voxel_m)
-        cands = generate_candidates(
-            cloud, cfg.grasp, st.geometry, obstacles=support_points(self.layout, "stage")
-        )
+        cands = generate_candidates(cloud, cfg.grasp, st.geometry, obstacles=st.stage_obstacles())
         scored = score_individual(cands, cloud, cfg.grasp)
         feasible, _ = self._pool(cands, scored, st.feasible_display(X_WO, cloud))
         return cands, scored, feasible
@@ -551,6 +618,7 @@ class ScanProcedure:
         st = self.steps
         cloud = self._observe(name)
         st.to_output_bin(name, cloud)
+        st.set_phase(name, "finished")  # closes the output-bin phases' time in the breakdown
 
     def _clear_stage(self, name: str) -> bool:
         """After a failure, try to move whatever is on the stage to the output bin."""

@@ -315,3 +315,67 @@ def test_bin_pick_grasp_points_down_along_principal_axis() -> None:
     assert -X[2, 0] > 0.95  # approach straight down
     assert abs(X[:3, 2] @ axis) > 0.95  # pads along the long axis: fingers close across it
     assert not gripper_collides(X, scene.points)
+
+
+def test_pair_search_limits_abs_dot_and_reuses_known_feasibility(box: PointCloud) -> None:
+    cands = generate_candidates(box, FAST)
+    best = select_grasp_pair(box, FAST, candidates=cands)
+    known = {best.first.index: False, best.second.index: True}
+    calls: list[np.ndarray] = []
+
+    def feasible(X: np.ndarray) -> bool:
+        calls.append(X)
+        return True
+
+    pair = select_grasp_pair(
+        box, FAST, feasible=feasible, candidates=cands, max_abs_dot=0.05, known=known, max_checks=50
+    )
+    assert abs(pair.first.X_WG[:3, 0] @ pair.second.X_WG[:3, 0]) <= 0.05
+    assert best.first.index not in (pair.first.index, pair.second.index)  # known infeasible
+    for i in known:  # known candidates cost no call
+        assert not any(np.allclose(X, cands.X_WG[i]) for X in calls)
+    with pytest.raises(NoGraspError, match="checked"):
+        select_grasp_pair(
+            box, FAST, feasible=lambda X: False, candidates=cands, max_abs_dot=0.05, max_checks=5
+        )
+
+
+def test_stable_grasp_keeps_clear_of_the_support() -> None:
+    # A flat 9 x 6 x 4 cm block on a table: fingers (70 mm) are longer than it is tall, so a top
+    # grasp re-backed-off (centred) against the block alone would push its fingertips into the table.
+    block = box_cloud((0.09, 0.06, 0.04), 0.004, make_pose(p=[0.0, 0.0, 0.02]))
+    block = block.select(block.points[:, 2] > 1e-3)  # the bottom face is not seen
+    g = np.arange(-0.12, 0.12 + 1e-9, 0.005)
+    gx, gy = np.meshgrid(g, g, indexing="ij")
+    table = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
+    cands = generate_candidates(block, FAST, obstacles=table)
+    top = replace(FAST, max_feasibility_checks=400)
+
+    def from_above(X: np.ndarray) -> bool:
+        return bool(X[2, 0] < -0.9)
+
+    sel = select_stable_grasp(block, top, feasible=from_above, candidates=cands, obstacles=table)
+    assert not gripper_collides(sel.grasp.X_WG, table)
+    unaware = select_stable_grasp(block, top, feasible=from_above, candidates=cands)
+    assert gripper_collides(unaware.grasp.X_WG, table)  # what the obstacles prevent
+
+
+def test_stage_obstacles_cover_the_rim_and_leave_no_finger_sized_gap() -> None:
+    from robot.perception import WorkspaceLayout
+    from robot.procedure_steps import stage_obstacle_points
+
+    lay = WorkspaceLayout(
+        (0.55, 0.0), (0.16, 0.16, 0.12), (0.0, 0.5), (0.0, -0.5), (0.2, 0.3, 0.1), 0.02, (0.008, 0.006)
+    )
+    pts = stage_obstacle_points(lay, raise_m=0.005)
+    assert pts[:, 2].min() == pytest.approx(0.125)  # the top, raised
+    rim = pts[np.isclose(pts[:, 2], 0.12 + 0.008 + 0.005)]
+    d = rim[:, :2] - np.array([0.55, 0.0])
+    for axis in (0, 1):  # all four sides of the lip have points
+        assert np.any(d[:, axis] > 0.074) and np.any(d[:, axis] < -0.074)
+    # no hole a 12 mm finger could pass through anywhere on the top
+    probe = np.stack(np.meshgrid(np.linspace(0.47, 0.63, 41), np.linspace(-0.08, 0.08, 41)), -1).reshape(
+        -1, 2
+    )
+    gap = np.abs(probe[:, None, :] - pts[None, :, :2]).max(axis=2).min(axis=1)
+    assert gap.max() < WSG50.finger_thickness_m / 2
