@@ -23,6 +23,7 @@ from robot.coverage import ConfidenceMap, CoverageConfig, FrameGain
 from robot.coverage_predict import DisplayModel, GraspPrediction, gripper_mask_from_geometry
 from robot.events import Event, EventSink, SlipDetected
 from robot.gripper import WSG50, GripperGeometry
+from robot.inhand_registration import InHandConfig, InHandResult, align_in_hand, observed_points_G
 from robot.pointcloud import PointCloud
 from robot.transforms import invert
 
@@ -47,6 +48,12 @@ class RegraspConfig:
     """Display grasps in all, the pair included (the grasp budget)."""
     min_predicted_gain: float = 0.005
     """Candidates predicted to add less than this fraction are not worth a regrasp."""
+    upside_down_display: bool = True
+    """Regrasp candidates that approach from above are also predicted (and may be shown) upside
+    down, approach up: the display camera looks down, so their default display (approach down,
+    turning about the vertical) never shows the object's bottom."""
+    max_display_checks: int = 40
+    """Regrasps whose display pose is checked for IK, best predicted first."""
     publish_every: int = 10
     """Attach voxel arrays to every n-th CoverageUpdated event."""
     slip_detection: bool = False
@@ -64,6 +71,9 @@ class RegraspConfig:
     """Frames with fewer checked rays say nothing about a slip."""
     coverage: CoverageConfig = field(default_factory=CoverageConfig)
     """The confidence map."""
+    inhand: InHandConfig = field(default_factory=InHandConfig)
+    """Each display grasp's ``X_GO`` corrected from its first frames against the map
+    (:mod:`robot.inhand_registration`) before they update it."""
 
 
 class CoverageTracker:
@@ -93,6 +103,10 @@ class CoverageTracker:
         self._inconsistent = 0
         self.slipped_grasps: set[int] = set()
         """Display grasps during which a slip was detected."""
+        self.alignments: dict[int, InHandResult] = {}
+        """Per display grasp: the in-hand correction of its ``X_GO`` (accepted or not)."""
+        self._pending: list[tuple[NDArray[np.float32], float, NDArray[np.float64], float, int]] = []
+        self._pending_X_GO = np.eye(4)
 
     @property
     def observed(self) -> float:
@@ -112,11 +126,75 @@ class CoverageTracker:
         opening_m: float,
         grasp_index: int,
     ) -> float:
-        """Alg. 1 for one display frame, with the robot's pose knowledge; returns the observed fraction."""
+        """Alg. 1 for one display frame, with the robot's pose knowledge; returns the observed fraction.
+
+        With in-hand alignment on, the first :attr:`InHandConfig.frames` frames of a grasp wait
+        until its ``X_GO`` is corrected from them (:meth:`grasp_offset`), then all use the result."""
+        if self.config.inhand.enabled and grasp_index not in self.alignments:
+            self._pending.append(
+                (depth_m, time_s, np.asarray(X_WG, dtype=np.float64), opening_m, grasp_index)
+            )
+            self._pending_X_GO = np.asarray(X_GO, dtype=np.float64)
+            if len(self._pending) >= self.config.inhand.frames:
+                self.finish_grasp(grasp_index)
+            return self.observed
+        return self._apply(
+            depth_m, time_s, X_WG, self.grasp_offset(grasp_index, X_GO), opening_m, grasp_index
+        )
+
+    def grasp_offset(self, grasp_index: int, X_GO: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``X_GO`` of the grasp as the map uses it: the in-hand correction when one was accepted."""
+        res = self.alignments.get(grasp_index)
+        return res.X_GO if res is not None and res.accepted else np.asarray(X_GO, dtype=np.float64)
+
+    def finish_grasp(self, grasp_index: int) -> InHandResult | None:
+        """Correct the grasp's ``X_GO`` from the buffered frames and apply them (also when the display
+        ended with fewer frames than configured). None when nothing was buffered."""
+        frames = [f for f in self._pending if f[4] == grasp_index]
+        self._pending = []
+        if not frames:
+            return self.alignments.get(grasp_index)
+        res = self._align(frames, self._pending_X_GO)
+        self.alignments[grasp_index] = res
+        for depth, t, X_WG, opening, k in frames:
+            self._apply(depth, t, X_WG, res.X_GO, opening, k)
+        return res
+
+    def _mask(self, X_WG: NDArray[np.float64], opening_m: float) -> NDArray[np.uint8]:
         cam = self.camera
-        mask = gripper_mask_from_geometry(
+        return gripper_mask_from_geometry(
             cam.K, cam.X_WC, X_WG, self.geometry, opening_m, (cam.height, cam.width), dilate_px=3.0
         )
+
+    def _align(
+        self,
+        frames: list[tuple[NDArray[np.float32], float, NDArray[np.float64], float, int]],
+        X_GO: NDArray[np.float64],
+    ) -> InHandResult:
+        cfg, cam = self.config.inhand, self.camera
+        pts_M = self.map.positions_M
+        centre_M = pts_M.mean(axis=0)
+        radius = float(np.linalg.norm(pts_M - centre_M, axis=1).max()) + cfg.crop_margin_m
+        centre_G = X_GO[:3, :3] @ centre_M + X_GO[:3, 3]
+        P = [
+            observed_points_G(
+                depth, cam.K, cam.X_WC, X_WG, self._mask(X_WG, opening), centre_G, radius, cfg.pixel_step
+            )
+            for depth, _, X_WG, opening, _ in frames[:: max(cfg.frame_step, 1)]
+        ]
+        return align_in_hand(np.vstack(P), pts_M, self.map.normals_M, X_GO, cfg)
+
+    def _apply(
+        self,
+        depth_m: NDArray[np.float32],
+        time_s: float,
+        X_WG: NDArray[np.float64],
+        X_GO: NDArray[np.float64],
+        opening_m: float,
+        grasp_index: int,
+    ) -> float:
+        cam = self.camera
+        mask = self._mask(X_WG, opening_m)
         X_WO = X_WG @ X_GO
         if grasp_index not in self.slipped_grasps:
             gain = self.map.update(depth_m, cam.K, cam.X_WC, X_WO, mask, (cam.height, cam.width))

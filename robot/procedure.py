@@ -224,6 +224,7 @@ class ScanProcedure:
             st.tracker = CoverageTracker(cloud0, X_WO, cam, self.config.regrasp, self.sink, name, st.geometry)
             X_WG_first, X_WG_second = self._pair(name, cloud0, X_WO)
             writer = self._open_dataset(name)
+            self._initial_observation(writer, cloud0, X_WO)
             _, X_WO = st.display_grasp(name, 0, X_WG_first, X_WO, cloud0, writer, flipped=False)
             cloud1 = self._observe(name)
             X_motion, X_WG_second, _ = st.reregister(name, cloud0, cloud1, X_WG_second)
@@ -456,45 +457,86 @@ class ScanProcedure:
                 return
             X_WO = X_motion @ X_WO_prev
             try:
-                X = self._best_regrasp(name, cloud, X_WO)
+                X, approach = self._best_regrasp(name, cloud, X_WO)
             except NoGraspError as exc:
                 self.sink(Failure(name, self.cell.time_s(), f"no useful regrasp: {exc}", "continue"))
                 return
-            _, X_WO_after = st.display_grasp(name, k, X, X_WO, cloud, writer, flipped=False)
+            _, X_WO_after = st.display_grasp(
+                name, k, X, X_WO, cloud, writer, flipped=False, approach_W=approach
+            )
             cloud_prev, X_WO_prev, X_WO_expected = cloud, X_WO, X_WO_after
             k = len(writer.meta.grasps)
 
-    def _best_regrasp(self, name: str, cloud: PointCloud, X_WO: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The feasible candidate of lowest eq. 4.19 cost with a worthwhile predicted gain."""
-        st = self.steps
+    def _best_regrasp(
+        self, name: str, cloud: PointCloud, X_WO: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(grasp, display approach) of lowest eq. 4.19 cost with a worthwhile predicted gain.
+
+        Candidates that can be picked are predicted (Alg. 2) with their default display and, for
+        top grasps, also shown upside down (approach up: the camera looks down, so a top grasp's
+        default display never shows the bottom); the display pose's IK is then checked in cost
+        order, so the pool is not limited to what the default display reaches."""
+        st, rc = self.steps, self.config.regrasp
         assert st.tracker is not None
         st.set_phase(name, "plan_regrasp")
-        cands, scored, feasible = self._feasible_pool(cloud, X_WO)
+        cfg = self.config
+        small = voxel_downsample(cloud, cfg.grasp_voxel_m)
+        cands = generate_candidates(
+            small, cfg.grasp, st.geometry, obstacles=support_points(self.layout, "stage")
+        )
+        scored = score_individual(cands, small, cfg.grasp)
+        pick_ok = st.feasible_pick()
+        pts = np.asarray(small.points, dtype=np.float64)
+
+        def ok(X_WG: NDArray[np.float64]) -> bool:
+            return st.closing_span(pts, X_WG) <= cfg.max_grasp_span_m and pick_ok(X_WG)
+
+        feasible, _ = self._pool(cands, scored, ok)
         if not feasible:
-            raise NoGraspError("no feasible grasp")
-        idx = np.array(feasible)
+            raise NoGraspError("no grasp can be picked")
+        rows: list[tuple[int, NDArray[np.float64]]] = []
+        for i in feasible:
+            a = st.display_approach(cands.X_WG[i])
+            rows.append((i, a))
+            if rc.upside_down_display and a[2] < -0.5:
+                rows.append((i, -a))
+        idx = np.array([i for i, _ in rows])
         X = cands.X_WG[idx]
-        approach = np.stack([st.display_pose(x, X_WO)[:3, 0] for x in X])
+        approach = np.stack([a for _, a in rows])
         point = np.asarray(st.display_point(), dtype=np.float64)
         pred = st.tracker.predict(X, X_WO, scored.cost[idx], approach, point)
-        useful = pred.delta_observed >= self.config.regrasp.min_predicted_gain
+        useful = pred.delta_observed >= rc.min_predicted_gain
         if not np.any(useful):
             raise NoGraspError(
-                f"no candidate is predicted to add {self.config.regrasp.min_predicted_gain:.1%}"
+                f"no candidate is predicted to add {rc.min_predicted_gain:.1%} "
+                f"(best {float(pred.delta_observed.max()):.2%} of {len(rows)} displays)"
             )
-        best = int(np.argmin(np.where(useful, pred.additional_cost, np.inf)))
-        st.extra.setdefault("regrasp_predicted_gain", []).append(float(pred.delta_observed[best]))
-        self.sink(
-            GraspsChosen(
-                name,
-                self.cell.time_s(),
-                "regrasp",
-                [X[best]],
-                [float(pred.additional_cost[best])],
-                {"predicted_gain": float(pred.delta_observed[best])},
+        order = np.argsort(np.where(useful, pred.additional_cost, np.inf), kind="stable")
+        checked = 0
+        for j in order[: int(np.count_nonzero(useful))]:
+            if checked >= rc.max_display_checks:
+                break
+            checked += 1
+            if not st.display_reachable(X[j], X_WO, approach[j]):
+                continue
+            gain = float(pred.delta_observed[j])
+            st.extra.setdefault("regrasp_predicted_gain", []).append(gain)
+            st.extra.setdefault("regrasp_display_approach", []).append(approach[j].tolist())
+            self.sink(
+                GraspsChosen(
+                    name,
+                    self.cell.time_s(),
+                    "regrasp",
+                    [X[j]],
+                    [float(pred.additional_cost[j])],
+                    {"predicted_gain": gain},
+                )
             )
+            return X[j], approach[j]
+        raise NoGraspError(
+            f"none of the {checked} best regrasps (predicted gain up to "
+            f"{float(pred.delta_observed[useful].max()):.1%}) reaches its display pose"
         )
-        return X[best]
 
     def _pool(self, cands: CandidateSet, scored: ScoredGrasps, ok: FeasibleFn) -> tuple[list[int], int]:
         """Feasible candidates in cost order, at most a quarter of the pool per approach direction."""
@@ -518,19 +560,6 @@ class ScanProcedure:
                 per_direction[d] = per_direction.get(d, 0) + 1
         return feasible, checked
 
-    def _feasible_pool(
-        self, cloud: PointCloud, X_WO: NDArray[np.float64]
-    ) -> tuple[CandidateSet, ScoredGrasps, list[int]]:
-        """Candidates on ``cloud``, their Method 2 scores, and the feasible pool."""
-        st, cfg = self.steps, self.config
-        cloud = voxel_downsample(cloud, cfg.grasp_voxel_m)
-        cands = generate_candidates(
-            cloud, cfg.grasp, st.geometry, obstacles=support_points(self.layout, "stage")
-        )
-        scored = score_individual(cands, cloud, cfg.grasp)
-        feasible, _ = self._pool(cands, scored, st.feasible_display(X_WO, cloud))
-        return cands, scored, feasible
-
     def _open_dataset(self, name: str) -> ScanDatasetWriter:
         cam = self.cell.cameras()[self.config.display_camera]
         meta = ScanMeta(
@@ -546,6 +575,13 @@ class ScanProcedure:
         )
         self.steps.meta = meta
         return ScanDatasetWriter(self.out_dir / name, meta, overwrite=True)
+
+    @staticmethod
+    def _initial_observation(writer: ScanDatasetWriter, cloud: PointCloud, X_WO: NDArray[np.float64]) -> None:
+        """Store the unoccluded stage cloud grasp 0's ``X_GO`` estimate came from and the ``X_WO``
+        estimate of then (recon corrects grasp 0's offset against it); grey without colours."""
+        colors = cloud.colors if cloud.colors is not None else np.full((len(cloud), 3), 128, np.uint8)
+        writer.set_initial_observation(cloud.points, colors, X_WO)
 
     def _to_output_bin(self, name: str) -> None:
         st = self.steps

@@ -475,21 +475,43 @@ class Steps:
         """``X_WO`` of the scan: world-aligned, at the cloud's centroid."""
         return make_pose(np.eye(3), cloud.points.mean(axis=0))
 
-    def display_pose(self, X_WG: NDArray[np.float64], X_WO: NDArray[np.float64]) -> NDArray[np.float64]:
+    def display_pose(
+        self,
+        X_WG: NDArray[np.float64],
+        X_WO: NDArray[np.float64],
+        approach_W: NDArray[np.float64] | None = None,
+    ) -> NDArray[np.float64]:
         """Gripper pose presenting the object held by ``X_WG`` at the display point.
 
         The approach axis points down for top-ish grasps and across the camera's view
         (±y) otherwise, so the wrist turn rotates the object about an axis perpendicular
         to the optical axis; the turn about G's x is left to IK (``free_axis='x'``).
+        ``approach_W`` overrides the approach axis (a regrasp shows a top grasp's object
+        upside down, approach up, so that the camera, which looks down, sees its bottom).
         """
-        a = X_WG[:3, 0]
-        x = np.array([0.0, 0.0, -1.0]) if a[2] < -0.5 else np.array([0.0, 1.0 if a[1] >= 0 else -1.0, 0.0])
+        x = self.display_approach(X_WG) if approach_W is None else np.asarray(approach_W, dtype=np.float64)
+        x = x / np.linalg.norm(x)
         y = np.cross(np.array([0.0, 0.0, 1.0]) if abs(x[2]) < 0.5 else np.array([1.0, 0.0, 0.0]), x)
         y /= np.linalg.norm(y)
         R = np.stack([x, y, np.cross(x, y)], axis=1)
         p_G_centre = (invert(X_WG) @ X_WO)[:3, 3]
         point = np.asarray(self.display_point(), dtype=np.float64)
         return make_pose(R, point - x * p_G_centre[0])
+
+    @staticmethod
+    def display_approach(X_WG: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The default display approach axis of a grasp: down for top-ish grasps, else ±y of W."""
+        a = X_WG[:3, 0]
+        return np.array([0.0, 0.0, -1.0]) if a[2] < -0.5 else np.array([0.0, 1.0 if a[1] >= 0 else -1.0, 0.0])
+
+    def display_reachable(
+        self, X_WG: NDArray[np.float64], X_WO: NDArray[np.float64], approach_W: NDArray[np.float64]
+    ) -> bool:
+        """Collision-free IK of the display pose with approach ``approach_W`` for the object held by
+        ``X_WG`` (the pick's own feasibility is checked apart)."""
+        held = self.world.held(X_WG, self.geometry)
+        X_disp = self.display_pose(X_WG, X_WO, approach_W)
+        return self._ik_ok(X_disp, self.home_q, held, free_axis="x") is not None
 
     def display_point(self) -> tuple[float, float, float]:
         cam = self.cell.cameras()[self.config.display_camera]
@@ -505,9 +527,11 @@ class Steps:
         cloud: PointCloud,
         writer: ScanDatasetWriter,
         flipped: bool,
+        approach_W: NDArray[np.float64] | None = None,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Grasp ``k``: pick, display with capture, place (flipped). Retries with next-best grasps.
 
+        ``approach_W`` is the display approach axis (default :meth:`display_approach`).
         Returns the grasp used and the object's pose after the place.
         """
         cfg = self.config
@@ -517,7 +541,9 @@ class Steps:
             if self.pick(name, X, f"display_{k}"):
                 X = self.picked_X  # the grasp as executed (maybe its half-turned twin)
                 X_GO = invert(X) @ X_WO
-                self._display(name, k, X, X_GO, writer)
+                self._display(name, k, X, X_GO, writer, approach_W if attempt == 0 else None)
+                X_GO = self._measured_offset(k, X_GO)
+                X_WO = X @ X_GO
                 X_place = place_flipped_pose(X, self.geometry, self._turn_centre(X, X_WO)) if flipped else X
                 self.set_phase(name, "place_flipped" if flipped else "place", k)
                 try:
@@ -541,6 +567,25 @@ class Steps:
             self.retries += 1
             X = self._alternative(name, X, tried, X_WO)
         raise GraspError(f"display grasp {k} failed {cfg.max_grasp_attempts} times")
+
+    def _measured_offset(self, k: int, X_GO: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Grasp ``k``'s ``X_GO`` as the display measured it (the map's in-hand correction from the
+        first frames, when it was accepted), else the kinematic estimate."""
+        if self.tracker is None:
+            return X_GO
+        res = self.tracker.finish_grasp(k)
+        if res is not None:
+            self.extra.setdefault("inhand_alignment", []).append(
+                {
+                    "grasp": k,
+                    "accepted": res.accepted,
+                    "translation_mm": round(res.translation_m * 1e3, 2),
+                    "rotation_deg": round(float(np.degrees(res.rotation_rad)), 2),
+                    "fitness": [round(res.fitness_before, 3), round(res.fitness_after, 3)],
+                    "reason": res.reason,
+                }
+            )
+        return self.tracker.grasp_offset(k, X_GO)
 
     def _alternative(
         self,
@@ -574,10 +619,11 @@ class Steps:
         X_WG: NDArray[np.float64],
         X_GO: NDArray[np.float64],
         writer: ScanDatasetWriter,
+        approach_W: NDArray[np.float64] | None = None,
     ) -> None:
         cfg = self.config
         self.set_phase(name, "to_display", k)
-        X_disp = self.display_pose(X_WG, X_WG @ X_GO)
+        X_disp = self.display_pose(X_WG, X_WG @ X_GO, approach_W)
         self._sync()
         q_disp = self.planner.centred_wrist(
             self.planner.ik(X_disp, self.cell.joint_positions(), self.held, free_axis="x")

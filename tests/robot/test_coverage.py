@@ -542,3 +542,62 @@ def test_a_slip_during_a_display_takes_back_its_credit_and_the_regrasp_still_see
     assert not [e for e in events if isinstance(e, SlipDetected) and e.grasp_index == 1]
     assert tracker.map.confidence[bottom].mean() > after_slip[bottom].mean()
     assert np.all(tracker.map.confidence >= after_slip - 1e-12)
+
+
+def test_in_hand_alignment_corrects_a_pushed_grasp_before_crediting_the_map() -> None:
+    """The fingers pushed the box 15 mm along the closing axis and turned it 6 deg: the tracker
+    measures the offset from the display's first frames (the map credits the true pose) while a
+    tracker without the correction keeps the kinematic estimate."""
+    from scipy.spatial.transform import Rotation
+
+    from robot.cell import CameraInfo
+    from robot.coverage_tracking import CoverageTracker, RegraspConfig
+    from robot.inhand_registration import InHandConfig
+    from robot.pointcloud import PointCloud
+
+    renderer = MeshRenderer(box_mesh(BOX_EXT))
+    pts_O = np.asarray(box_mesh(BOX_EXT).sample_points_uniformly(40000).points)
+    pts_O = pts_O[pts_O[:, 2] > -BOX_EXT[2] / 2 + 1e-3]
+    cam = CameraInfo("scan", HW[1], HW[0], K, SCAN_X_WC)
+    X_GO = object_pose_in_grasp(BOX_X_WO0, BOX_X_WO0 @ grasp_X_MG([0, 1, 0], [1, 0, 0]))
+    push = make_pose(rot_z(np.deg2rad(6.0)), [0.015, 0.0, 0.0])  # in O
+    X_GO_true = X_GO @ push
+    c = SCAN_X_WC[:3, 3] + 0.45 * SCAN_X_WC[:3, 2]
+    axis = np.cross(c - SCAN_X_WC[:3, 3], [0.0, 0.0, 1.0])
+    axis /= np.linalg.norm(axis)
+    trackers = {
+        on: CoverageTracker(
+            PointCloud(transform_points(BOX_X_WO0, pts_O)),
+            BOX_X_WO0,
+            cam,
+            RegraspConfig(inhand=InHandConfig(enabled=on, frames=6, frame_step=1)),
+            lambda e: None,
+            "box",
+        )
+        for on in (True, False)
+    }
+    for k, a in enumerate(np.linspace(0.0, np.pi, 12, endpoint=False)):
+        X_WO = make_pose(Rotation.from_rotvec(a * axis).as_matrix() @ BOX_X_WO0[:3, :3], c)
+        X_WG = X_WO @ invert(X_GO)  # where the robot believes the object is
+        depth = renderer.depth(X_WG @ X_GO_true, SCAN_X_WC)
+        for t in trackers.values():
+            t.update(depth, float(k), X_WG, X_GO, 0.09, 0)
+    on, off = trackers[True], trackers[False]
+    res = on.finish_grasp(0)
+    assert res is not None and res.accepted and res.fitness_after > res.fitness_before
+    err = invert(X_GO_true) @ on.grasp_offset(0, X_GO)
+    assert np.linalg.norm(err[:3, 3]) < 0.003
+    assert np.degrees(np.arccos(np.clip((np.trace(err[:3, :3]) - 1) / 2, -1, 1))) < 1.5
+    assert off.finish_grasp(0) is None and np.allclose(off.grasp_offset(0, X_GO), X_GO)
+    assert len(on.history) == len(off.history)  # every buffered frame was applied
+
+
+def test_in_hand_alignment_rejects_points_that_are_not_the_object() -> None:
+    from robot.inhand_registration import align_in_hand
+
+    pts_O = np.asarray(box_mesh(BOX_EXT).sample_points_uniformly(20000).points)
+    m = ConfidenceMap.from_cloud(pts_O, None, np.eye(4), CoverageConfig(fill_bottom=False))
+    rng = np.random.default_rng(0)
+    noise = rng.uniform(-0.1, 0.1, size=(3000, 3))
+    res = align_in_hand(noise, m.positions_M, m.normals_M, np.eye(4))
+    assert not res.accepted and np.allclose(res.X_GO, np.eye(4)) and res.reason
