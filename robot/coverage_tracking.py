@@ -48,10 +48,13 @@ class RegraspConfig:
     """Display grasps in all, the pair included (the grasp budget)."""
     min_predicted_gain: float = 0.005
     """Candidates predicted to add less than this fraction are not worth a regrasp."""
-    upside_down_display: bool = True
-    """Regrasp candidates that approach from above are also predicted (and may be shown) upside
-    down, approach up: the display camera looks down, so their default display (approach down,
-    turning about the vertical) never shows the object's bottom."""
+    bottom_displays: bool = True
+    """Regrasp candidates that approach from above are also predicted (and may be shown) with the
+    approach turned toward the display camera (horizontally, and straight up): the camera looks
+    down, so their default display (approach down, turning about the vertical) never shows the
+    object's bottom."""
+    max_failed_regrasps: int = 2
+    """Regrasps whose pick did not hold (nothing recorded) are replanned without them this often."""
     max_display_checks: int = 40
     """Regrasps whose display pose is checked for IK, best predicted first."""
     publish_every: int = 10
@@ -71,6 +74,11 @@ class RegraspConfig:
     """Frames with fewer checked rays say nothing about a slip."""
     coverage: CoverageConfig = field(default_factory=CoverageConfig)
     """The confidence map."""
+    model_every: int = 8
+    """Every n-th display frame adds its object points (in O, at the measured ``X_GO``) to the
+    object model the regrasp loop registers the re-observed object against (0: no model)."""
+    model_voxel_m: float = 0.003
+    """Voxel edge of that model (m)."""
     inhand: InHandConfig = field(default_factory=InHandConfig)
     """Each display grasp's ``X_GO`` corrected from its first frames against the map
     (:mod:`robot.inhand_registration`) before they update it."""
@@ -105,6 +113,7 @@ class CoverageTracker:
         """Display grasps during which a slip was detected."""
         self.alignments: dict[int, InHandResult] = {}
         """Per display grasp: the in-hand correction of its ``X_GO`` (accepted or not)."""
+        self._model: list[NDArray[np.float64]] = []
         self._pending: list[tuple[NDArray[np.float32], float, NDArray[np.float64], float, int]] = []
         self._pending_X_GO = np.eye(4)
 
@@ -199,6 +208,8 @@ class CoverageTracker:
         if grasp_index not in self.slipped_grasps:
             gain = self.map.update(depth_m, cam.K, cam.X_WC, X_WO, mask, (cam.height, cam.width))
             self._watch_slip(gain, time_s, grasp_index)
+            if self.config.model_every > 0 and self._frames % self.config.model_every == 0:
+                self._add_to_model(depth_m, X_WG, X_GO, mask)
         frac = self.observed
         self.history.append((time_s, frac))
         self._frames += 1
@@ -215,6 +226,33 @@ class CoverageTracker:
             )
         )
         return frac
+
+    def _add_to_model(
+        self,
+        depth_m: NDArray[np.float32],
+        X_WG: NDArray[np.float64],
+        X_GO: NDArray[np.float64],
+        mask: NDArray[np.uint8],
+    ) -> None:
+        pts_M = self.map.positions_M
+        centre_M = pts_M.mean(axis=0)
+        radius = float(np.linalg.norm(pts_M - centre_M, axis=1).max()) + 0.01
+        cam = self.camera
+        p_G = observed_points_G(
+            depth_m, cam.K, cam.X_WC, X_WG, mask, X_GO[:3, :3] @ centre_M + X_GO[:3, 3], radius, 3
+        )
+        self._model.append(p_G @ invert(X_GO)[:3, :3].T + invert(X_GO)[:3, 3])
+
+    def model_points(self) -> NDArray[np.float64]:
+        """The object as the displays saw it, in O (m; one point per ``model_voxel_m`` voxel), at
+        the measured grasp offsets; the stage cloud's voxels while no display frame was added."""
+        if not self._model:
+            return self.map.positions_M.copy()
+        P = np.vstack([self.map.positions_M[~self.map.is_bottom], *self._model])
+        _, first = np.unique(
+            np.floor(P / self.config.model_voxel_m).astype(np.int64), axis=0, return_index=True
+        )
+        return P[np.sort(first)]
 
     def _watch_slip(self, gain: FrameGain, time_s: float, grasp_index: int) -> None:
         """Detect a slip from the depth consistency; take back the credit of the slipped frames."""

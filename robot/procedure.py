@@ -441,41 +441,76 @@ class ScanProcedure:
     ) -> None:
         """Method 2.5: while eq. 4.17 fails and the grasp budget allows, display the grasp that adds most.
 
-        Each round re-observes the object, registers it to the previous cloud (the motion the
-        robot expects as prior: the flip of Alg. 3), predicts the gain of feasible candidates
-        (Alg. 2) and executes the one of lowest eq. 4.19 cost.
+        Each round re-observes the object and locates it (:meth:`Steps.locate`: the displays'
+        object model at the pose the last place left it, registered to the new cloud; the previous
+        cloud with the expected motion as fallback), predicts the gain of the candidates that can
+        be picked (Alg. 2) and executes the one of lowest eq. 4.19 cost whose display is reachable.
+        A regrasp that fails ends the regrasps; the scan of the displays before it stands.
         """
         st, rc = self.steps, self.config.regrasp
         assert st.tracker is not None
         k = len(writer.meta.grasps)
+        failed_OG: list[NDArray[np.float64]] = []  # regrasps that did not hold, in the object frame
         while rc.enabled and not st.tracker.fully_seen() and k < rc.max_display_grasps:
             try:  # the pair's scan is complete: a regrasp that cannot start ends the regrasps, not the scan
                 cloud = self._observe(name)
-                X_motion = st.register_to(name, cloud_prev, cloud, X_WO_expected @ invert(X_WO_prev))
+                X_WO = st.locate(name, cloud, X_WO_expected, cloud_prev, X_WO_prev)
             except (GraspError, RegistrationError) as exc:
                 self.sink(Failure(name, self.cell.time_s(), f"no regrasp: {exc}", "continue"))
                 return
-            X_WO = X_motion @ X_WO_prev
+            st.extra.setdefault("regrasp_X_WO", []).append(X_WO.tolist())
             try:
-                X, approach = self._best_regrasp(name, cloud, X_WO)
+                X, approach = self._best_regrasp(name, cloud, X_WO, [X_WO @ x for x in failed_OG])
             except NoGraspError as exc:
                 self.sink(Failure(name, self.cell.time_s(), f"no useful regrasp: {exc}", "continue"))
                 return
-            _, X_WO_after = st.display_grasp(
-                name, k, X, X_WO, cloud, writer, flipped=False, approach_W=approach
-            )
+            n_frames = writer.n_frames
+            try:
+                _, X_WO_after = st.display_grasp(
+                    name, k, X, X_WO, cloud, writer, flipped=False, approach_W=approach
+                )
+            except (GraspError, PlanningError) as exc:  # the pair's scan stands; the object is put back
+                self._put_back(name)
+                retry = writer.n_frames == n_frames and len(failed_OG) < rc.max_failed_regrasps
+                self.sink(
+                    Failure(
+                        name, self.cell.time_s(), f"regrasp failed: {exc}", "retry" if retry else "continue"
+                    )
+                )
+                if not retry:  # frames of it were recorded, or too many failed: the scan ends here
+                    return
+                failed_OG.append(invert(X_WO) @ X)
+                cloud_prev, X_WO_prev, X_WO_expected = cloud, X_WO, X_WO  # the object stays (or is re-found)
+                continue
             cloud_prev, X_WO_prev, X_WO_expected = cloud, X_WO, X_WO_after
             k = len(writer.meta.grasps)
 
+    def _put_back(self, name: str) -> None:
+        """After a failed regrasp: a held object goes back where it was picked (or is let go)."""
+        st = self.steps
+        if not self.cell.gripper_state().holding:
+            st.held = None
+            return
+        try:
+            st.put_down(name, st.picked_X)
+        except (ScancellError, ValueError) as exc:
+            self.sink(Failure(name, self.cell.time_s(), f"could not put the object back: {exc}", "continue"))
+            st.release_if_holding()
+
     def _best_regrasp(
-        self, name: str, cloud: PointCloud, X_WO: NDArray[np.float64]
+        self,
+        name: str,
+        cloud: PointCloud,
+        X_WO: NDArray[np.float64],
+        exclude: list[NDArray[np.float64]] | None = None,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(grasp, display approach) of lowest eq. 4.19 cost with a worthwhile predicted gain.
 
         Candidates that can be picked are predicted (Alg. 2) with their default display and, for
-        top grasps, also shown upside down (approach up: the camera looks down, so a top grasp's
-        default display never shows the bottom); the display pose's IK is then checked in cost
-        order, so the pool is not limited to what the default display reaches."""
+        top grasps, also with the displays that turn the object's bottom to the camera
+        (:meth:`Steps.bottom_display_approaches`: the camera looks down, so a top grasp's default
+        display, approach down, never shows the bottom); the display pose's IK is then checked in
+        cost order, so the pool is not limited to what the default display reaches."""
         st, rc = self.steps, self.config.regrasp
         assert st.tracker is not None
         st.set_phase(name, "plan_regrasp")
@@ -488,18 +523,28 @@ class ScanProcedure:
         pick_ok = st.feasible_pick()
         pts = np.asarray(small.points, dtype=np.float64)
 
+        def near_failed(X_WG: NDArray[np.float64]) -> bool:  # within 15 mm and 25 deg of one that failed
+            return any(
+                float(np.linalg.norm(X_WG[:3, 3] - b[:3, 3])) < 0.015 and float(X_WG[:3, 0] @ b[:3, 0]) > 0.9
+                for b in exclude or ()
+            )
+
         def ok(X_WG: NDArray[np.float64]) -> bool:
-            return st.closing_span(pts, X_WG) <= cfg.max_grasp_span_m and pick_ok(X_WG)
+            return (
+                not near_failed(X_WG) and st.closing_span(pts, X_WG) <= cfg.max_grasp_span_m and pick_ok(X_WG)
+            )
 
         feasible, _ = self._pool(cands, scored, ok)
         if not feasible:
             raise NoGraspError("no grasp can be picked")
+        st.last_scored, st.last_cloud = scored, small  # a failed pick retries among these
         rows: list[tuple[int, NDArray[np.float64]]] = []
+        extra = st.bottom_display_approaches() if rc.bottom_displays else []
         for i in feasible:
             a = st.display_approach(cands.X_WG[i])
             rows.append((i, a))
-            if rc.upside_down_display and a[2] < -0.5:
-                rows.append((i, -a))
+            if a[2] < -0.5:  # a top grasp: also shown bottom to the camera
+                rows.extend((i, b) for b in extra)
         idx = np.array([i for i, _ in rows])
         X = cands.X_WG[idx]
         approach = np.stack([a for _, a in rows])

@@ -33,8 +33,8 @@ from robot.grasping import ScoredGrasps, generate_candidates, select_stable_gras
 from robot.gripper import WSG50
 from robot.perception import WorkspaceLayout, support_points
 from robot.pointcloud import PointCloud, voxel_downsample
-from robot.registration import register, shift_grasp_if_moved
-from robot.transforms import invert, make_pose
+from robot.registration import RegistrationConfig, RegistrationError, register, shift_grasp_if_moved
+from robot.transforms import invert, make_pose, transform_points
 from robot.world_model import WorldModel
 
 if TYPE_CHECKING:
@@ -504,6 +504,16 @@ class Steps:
         a = X_WG[:3, 0]
         return np.array([0.0, 0.0, -1.0]) if a[2] < -0.5 else np.array([0.0, 1.0 if a[1] >= 0 else -1.0, 0.0])
 
+    def bottom_display_approaches(self) -> list[NDArray[np.float64]]:
+        """Display approach axes that show a top grasp's object bottom to the display camera: toward
+        the camera horizontally (the bottom faces it), and straight up (upside down)."""
+        z_C = self.cell.cameras()[self.config.display_camera].X_WC[:3, 2]
+        toward = -np.array([z_C[0], z_C[1], 0.0])
+        out = [np.array([0.0, 0.0, 1.0])]
+        if float(np.linalg.norm(toward)) > 1e-6:
+            out.insert(0, toward / np.linalg.norm(toward))
+        return out
+
     def display_reachable(
         self, X_WG: NDArray[np.float64], X_WO: NDArray[np.float64], approach_W: NDArray[np.float64]
     ) -> bool:
@@ -541,7 +551,22 @@ class Steps:
             if self.pick(name, X, f"display_{k}"):
                 X = self.picked_X  # the grasp as executed (maybe its half-turned twin)
                 X_GO = invert(X) @ X_WO
-                self._display(name, k, X, X_GO, writer, approach_W if attempt == 0 else None)
+                n_before = writer.n_frames
+                try:
+                    self._display(name, k, X, X_GO, writer, approach_W if attempt == 0 else None)
+                except GraspError:
+                    if writer.n_frames > n_before:  # its frames are in the dataset: say what they show
+                        writer.meta.grasps.append(
+                            {
+                                "index": k,
+                                "X_WG": X.tolist(),
+                                "X_GO_estimate": self._measured_offset(k, X_GO).tolist(),
+                                "attempts": attempt + 1,
+                                "completed": False,
+                            }
+                        )
+                    raise
+                X_GO_kinematic = X_GO
                 X_GO = self._measured_offset(k, X_GO)
                 X_WO = X @ X_GO
                 X_place = place_flipped_pose(X, self.geometry, self._turn_centre(X, X_WO)) if flipped else X
@@ -558,6 +583,8 @@ class Steps:
                         "index": k,
                         "X_WG": X.tolist(),
                         "X_GO_estimate": X_GO.tolist(),
+                        # X_WG^-1 X_WO of the stage estimate, before the display's in-hand correction
+                        "X_GO_kinematic": X_GO_kinematic.tolist(),
                         "X_WG_place": X_place.tolist(),
                         "attempts": attempt + 1,
                     }
@@ -686,6 +713,42 @@ class Steps:
         res = register(cloud_prev, cloud, X_prior=X_prior)
         self.extra.setdefault("regrasp_registration_fitness", []).append(float(res.fitness))
         return res.X_motion
+
+    def locate(
+        self,
+        name: str,
+        cloud: PointCloud,
+        X_WO_expected: NDArray[np.float64],
+        cloud_prev: PointCloud,
+        X_WO_prev: NDArray[np.float64],
+    ) -> NDArray[np.float64]:
+        """``X_WO`` of the object re-observed as ``cloud`` before a regrasp.
+
+        The object model the displays built (:meth:`CoverageTracker.model_points`: every side, in
+        O at the measured grasp offsets) is placed at ``X_WO_expected`` (the place the robot just
+        made) and registered to ``cloud``: after Alg. 3's flip the stage cameras see faces the
+        previous stage cloud does not hold, the model holds them. When that is rejected (or there
+        is no model), ``cloud_prev`` (at ``X_WO_prev``) is registered with the expected motion as
+        prior, as before."""
+        self.set_phase(name, "reregister")
+        if self.tracker is not None:
+            model = PointCloud(transform_points(X_WO_expected, self.tracker.model_points()))
+            try:
+                res = register(model, cloud, X_prior=np.eye(4))
+            except RegistrationError as exc:
+                self.extra.setdefault("regrasp_registration", []).append({"model": str(exc)})
+            else:
+                # a flipped object may not rest flat (leaning on the stage's edge): 6-DoF from there
+                free_cfg = RegistrationConfig(planar=False, raise_on_reject=False)
+                free = register(model, cloud, free_cfg, X_prior=res.X_motion)
+                if free.reliable and free.target_fitness > res.target_fitness:
+                    res = free
+                self.extra.setdefault("regrasp_registration", []).append(
+                    {"model": True, "fitness": round(float(res.target_fitness), 3), "method": res.method}
+                )
+                return res.X_motion @ X_WO_expected
+        X_motion = self.register_to(name, cloud_prev, cloud, X_WO_expected @ invert(X_WO_prev))
+        return X_motion @ X_WO_prev
 
     def to_output_bin(self, name: str, cloud: PointCloud) -> None:
         """Stable grasp (4.5.1) from the stage, carry to the output bin, release."""

@@ -590,6 +590,13 @@ def test_in_hand_alignment_corrects_a_pushed_grasp_before_crediting_the_map() ->
     assert np.degrees(np.arccos(np.clip((np.trace(err[:3, :3]) - 1) / 2, -1, 1))) < 1.5
     assert off.finish_grasp(0) is None and np.allclose(off.grasp_offset(0, X_GO), X_GO)
     assert len(on.history) == len(off.history)  # every buffered frame was applied
+    # the displays' object model (regrasp registration) lies on the box, in O, at the measured offset
+    model = on.model_points()
+    assert len(model) > len(on.map.positions_M) // 2
+    inside = np.abs(model) <= BOX_EXT / 2 + 0.003
+    assert np.mean(np.all(inside, axis=1)) > 0.97
+    depth_in = np.min(BOX_EXT / 2 - np.abs(model), axis=1)  # distance inside the nearest face
+    assert np.mean(depth_in < 0.004) > 0.95
 
 
 def test_in_hand_alignment_rejects_points_that_are_not_the_object() -> None:
