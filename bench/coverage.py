@@ -5,7 +5,12 @@
 - ``update_ms``: Alg. 1 for one 640x480 frame on a 5 mm map of a 20 cm object (median of 30);
 - ``predict_ms``: Alg. 2, 8 display views of one candidate, every voxel still unseen (median of 10);
 - per object, from the scan loop: ``observed_after_pair``, ``observed_final``, ``grasps_used``
-  (display grasps) and a before/after picture of the map around the first regrasp.
+  (display grasps) and a before/after picture of the map around the first regrasp;
+- per display grasp (simulator ground truth), ``X_GO_error``: the error (mm, deg) of the loop's
+  ``X_GO_estimate`` (measured in the hand) and of ``X_GO_kinematic`` (the stage estimate before the
+  display) against the true grasp offset at the display's first frame; the object frame O is tied
+  to the body by the true pose at the first stage observation (``initial_observation.npz``'s
+  ``X_WO_estimate``). Rotations about a round object's axis count in full.
 """
 
 from __future__ import annotations
@@ -27,10 +32,14 @@ import open3d as o3d
 from bench.objects import DEFAULT_DENSITY_KG_M3, object_mass, object_sources
 from bench.plots import plot_confidence_maps
 from bench.report import write_results
+from recon.dataset import ScanDataset, read_initial_observation
+from robot import procedure
 from robot.coverage import ConfidenceMap
 from robot.coverage_predict import DisplayModel
+from robot.registration import motion_magnitude
+from robot.sim.ground_truth import object_pose
 from robot.sim.scan_run import SimRunConfig, run_sim
-from robot.transforms import look_at, make_pose, rot_z, transform_points
+from robot.transforms import invert, look_at, make_pose, rot_z, transform_points
 
 K = np.array([[616.0, 0.0, 319.5], [0.0, 616.0, 239.5], [0.0, 0.0, 1.0]])
 
@@ -102,17 +111,76 @@ def dataset_figures(name: str, dataset: Path, out: Path) -> dict[str, Any]:
     }
 
 
+class StageTruth:
+    """While active, records the true pose of the object on the stage at each of the loop's stage
+    observations (simulator only: wraps :meth:`ScanProcedure._observe`)."""
+
+    def __init__(self) -> None:
+        self.poses: list[np.ndarray] = []
+        self._orig = procedure.ScanProcedure._observe
+
+    def __enter__(self) -> StageTruth:
+        orig, poses = self._orig, self.poses
+
+        def observe(proc: procedure.ScanProcedure, name: str) -> Any:
+            cloud = orig(proc, name)
+            centre = np.asarray(proc.layout.stage_center_xy_m)
+            cell: Any = proc.cell
+            bodies = {o: object_pose(cell, o) for o in cell.object_names()}
+            poses.append(min(bodies.values(), key=lambda X: float(np.linalg.norm(X[:2, 3] - centre))))
+            return cloud
+
+        procedure.ScanProcedure._observe = observe  # type: ignore[method-assign, assignment]
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        procedure.ScanProcedure._observe = self._orig  # type: ignore[method-assign]
+
+
+def grasp_errors(dataset: Path, truth_X_WB0: np.ndarray) -> list[dict[str, Any]]:
+    """Per display grasp: error (mm, deg) of ``X_GO_estimate`` and ``X_GO_kinematic`` against the truth."""
+    init = read_initial_observation(dataset)
+    if init is None:
+        return []
+    ds = ScanDataset(dataset)
+    if not ds.has_ground_truth():
+        return []
+    X_OB = invert(init[2]) @ truth_X_WB0  # the body in O, as O was defined on the stage
+    rows = []
+    for k, g in enumerate(ds.meta.grasps):
+        idx = [i for i, r in enumerate(ds.records) if r.grasp_index == k]
+        if not idx:
+            continue
+        X_WG = np.asarray(ds.records[idx[0]].X_WG, dtype=np.float64)
+        X_GO_true = invert(X_WG) @ ds.gt_X_WO(idx[0]) @ invert(X_OB)
+        row: dict[str, Any] = {"grasp": k}
+        for key in ("X_GO_estimate", "X_GO_kinematic"):
+            if key in g:
+                # translation of the object's centre (O's origin), rotation angle
+                D = invert(X_GO_true) @ np.asarray(g[key], dtype=np.float64)
+                row[key] = [
+                    round(float(np.linalg.norm(D[:3, 3])) * 1e3, 2),
+                    round(float(np.degrees(motion_magnitude(D)[1])), 2),
+                ]
+        rows.append(row)
+    return rows
+
+
 def loop_figures(name: str, source: str, out: Path, seed: int) -> dict[str, Any]:
     """Coverage reached for one object by the scan loop (pair + regrasps)."""
     cfg = SimRunConfig(
         objects=(source,), seed=seed, masses_kg=(object_mass(name),), density_kg_m3=DEFAULT_DENSITY_KG_M3
     )
-    res = run_sim(cfg, out / name)
+    with StageTruth() as truth:
+        res = run_sim(cfg, out / name)
     done = [r.dataset_dir for r in res.reports if r.outcome == "scanned" and r.dataset_dir is not None]
     if not done or done[0] is None:
         reason = res.reports[0].reason if res.reports else "no report"
         return {"outcome": "failed", "reason": reason}
-    return dataset_figures(name, done[0], out)
+    row = dataset_figures(name, done[0], out)
+    row["X_GO_error_mm_deg"] = grasp_errors(done[0], truth.poses[0]) if truth.poses else []
+    row["reason"] = res.reports[0].reason  # e.g. a failure after the scan (the output bin)
+    return row
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -125,7 +193,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--from-scans", type=Path, default=None, help="read a bench.grasping run's scans (its --out)"
     )
+    ap.add_argument("--only", default="", help="comma-separated object names (default: all)")
     args = ap.parse_args(argv)
+    only = {n for n in args.only.split(",") if n}
     timing = timing_figures()
     print(timing, flush=True)
     rows: list[dict[str, Any]] = []
@@ -137,6 +207,8 @@ def main(argv: list[str] | None = None) -> None:
             print(rows[-1], flush=True)
     elif not args.no_loop:
         for name, source in object_sources(args.objects):
+            if only and name not in only:
+                continue
             row = {"object": name, **loop_figures(name, source, args.out, args.seed)}
             rows.append(row)
             print(row, flush=True)

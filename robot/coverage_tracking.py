@@ -48,11 +48,11 @@ class RegraspConfig:
     """Display grasps in all, the pair included (the grasp budget)."""
     min_predicted_gain: float = 0.005
     """Candidates predicted to add less than this fraction are not worth a regrasp."""
-    bottom_displays: bool = True
+    bottom_display_tilts_deg: tuple[float, ...] = (25.0, 50.0)
     """Regrasp candidates that approach from above are also predicted (and may be shown) with the
-    approach turned toward the display camera (horizontally, and straight up): the camera looks
-    down, so their default display (approach down, turning about the vertical) never shows the
-    object's bottom."""
+    approach pointing toward the display camera, tilted down by these angles (deg; empty: off). The
+    camera looks down, so their default display (approach down, turning about the vertical) never
+    shows the object's bottom; pointing at the camera level or up is out of the arm's reach there."""
     max_failed_regrasps: int = 2
     """Regrasps whose pick did not hold (nothing recorded) are replanned without them this often."""
     max_display_checks: int = 40

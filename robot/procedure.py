@@ -507,10 +507,11 @@ class ScanProcedure:
         """(grasp, display approach) of lowest eq. 4.19 cost with a worthwhile predicted gain.
 
         Candidates that can be picked are predicted (Alg. 2) with their default display and, for
-        top grasps, also with the displays that turn the object's bottom to the camera
+        top grasps, also with displays that turn the object's bottom toward the camera
         (:meth:`Steps.bottom_display_approaches`: the camera looks down, so a top grasp's default
         display, approach down, never shows the bottom); the display pose's IK is then checked in
-        cost order, so the pool is not limited to what the default display reaches."""
+        cost order (a quota per display approach), so the pool is not limited to what the default
+        display reaches."""
         st, rc = self.steps, self.config.regrasp
         assert st.tracker is not None
         st.set_phase(name, "plan_regrasp")
@@ -539,7 +540,7 @@ class ScanProcedure:
             raise NoGraspError("no grasp can be picked")
         st.last_scored, st.last_cloud = scored, small  # a failed pick retries among these
         rows: list[tuple[int, NDArray[np.float64]]] = []
-        extra = st.bottom_display_approaches() if rc.bottom_displays else []
+        extra = st.bottom_display_approaches(tuple(np.deg2rad(rc.bottom_display_tilts_deg)))
         for i in feasible:
             a = st.display_approach(cands.X_WG[i])
             rows.append((i, a))
@@ -558,9 +559,15 @@ class ScanProcedure:
             )
         order = np.argsort(np.where(useful, pred.additional_cost, np.inf), kind="stable")
         checked = 0
+        per_approach: dict[tuple[float, ...], int] = {}  # one unreachable display must not use up the checks
+        quota = max(rc.max_display_checks // 4, 1)
         for j in order[: int(np.count_nonzero(useful))]:
             if checked >= rc.max_display_checks:
                 break
+            key = tuple(np.round(approach[j], 2))
+            if per_approach.get(key, 0) >= quota:
+                continue
+            per_approach[key] = per_approach.get(key, 0) + 1
             checked += 1
             if not st.display_reachable(X[j], X_WO, approach[j]):
                 continue

@@ -504,15 +504,17 @@ class Steps:
         a = X_WG[:3, 0]
         return np.array([0.0, 0.0, -1.0]) if a[2] < -0.5 else np.array([0.0, 1.0 if a[1] >= 0 else -1.0, 0.0])
 
-    def bottom_display_approaches(self) -> list[NDArray[np.float64]]:
-        """Display approach axes that show a top grasp's object bottom to the display camera: toward
-        the camera horizontally (the bottom faces it), and straight up (upside down)."""
+    def bottom_display_approaches(self, tilts_rad: tuple[float, ...]) -> list[NDArray[np.float64]]:
+        """Display approach axes that turn a top grasp's object bottom (+x of G) toward the display
+        camera: pointing at the camera horizontally, tilted down by each of ``tilts_rad`` (the
+        camera looks down; the bottom stays visible while it faces less than 90° away from it)."""
         z_C = self.cell.cameras()[self.config.display_camera].X_WC[:3, 2]
         toward = -np.array([z_C[0], z_C[1], 0.0])
-        out = [np.array([0.0, 0.0, 1.0])]
-        if float(np.linalg.norm(toward)) > 1e-6:
-            out.insert(0, toward / np.linalg.norm(toward))
-        return out
+        n = float(np.linalg.norm(toward))
+        if n < 1e-6:
+            return []
+        toward /= n
+        return [np.cos(t) * toward + np.array([0.0, 0.0, -np.sin(t)]) for t in tilts_rad]
 
     def display_reachable(
         self, X_WG: NDArray[np.float64], X_WO: NDArray[np.float64], approach_W: NDArray[np.float64]
