@@ -9,7 +9,7 @@ be a few degrees off; the confidence map would then credit the display at the wr
 :func:`align_in_hand` corrects ``X_GO`` from the first frames of the display: the depth of
 ``frames`` display frames (gripper-mask pixels removed, cropped to a sphere about the assumed
 object) is back-projected into the gripper frame G (the wrist moves, G is where the object is
-fixed) and registered by robust point-to-plane ICP (open3d, Tukey loss) to the confidence
+fixed) and registered by damped, robust point-to-plane ICP (Tukey weights) to the confidence
 map's voxels placed at the assumed ``X_GO``. The correction is kept only when it raises the
 share of observed points lying on the map (``fitness``) and stays within bounds; otherwise the
 kinematic estimate stays. Units: m, rad.
@@ -52,6 +52,9 @@ class InHandConfig:
     """ICP correspondence distance of each level, coarse to fine (m)."""
     iterations: int = 30
     """ICP iterations per level at most."""
+    damping: float = 1e-2
+    """Levenberg damping of each ICP step, relative to the mean curvature of the problem: directions
+    the points do not constrain (a round object's turn about its axis) stay where the prior put them."""
     fitness_distance_m: float = 0.004
     """An observed point lies on the map when a voxel centre is within this (m)."""
     min_points: int = 200
@@ -111,6 +114,36 @@ def _fitness(points: F64, tree: cKDTree, d: float) -> float:
     return float(np.mean(np.isfinite(dist)))
 
 
+def _damped_step(P: F64, tree: cKDTree, Q: F64, N: F64, centre: F64, d: float, damping: float) -> F64:
+    """One point-to-plane Gauss-Newton step (Tukey weights, correspondences within ``d``) moving
+    ``P`` onto the surface (``Q``, normals ``N``), rotating about ``centre``. The damping keeps the
+    step from moving along directions the points do not constrain (a round object's turn about its
+    axis), which plain ICP lets drift."""
+    dist, j = tree.query(P, distance_upper_bound=d)
+    ok = np.isfinite(dist)
+    if np.count_nonzero(ok) < 6:
+        return np.eye(4)
+    p, q, n = P[ok] - centre, Q[j[ok]] - centre, N[j[ok]]
+    r = np.einsum("ij,ij->i", q - p, n)  # signed distances along the normals
+    w = np.clip(1.0 - (r / d) ** 2, 0.0, None) ** 2  # Tukey biweight
+    A = np.hstack([np.cross(p, n), n])
+    H = (A * w[:, None]).T @ A
+    g = (A * w[:, None]).T @ r
+    lam = damping * max(float(np.trace(H)) / 6.0, 1e-12)
+    x = np.linalg.solve(H + lam * np.eye(6), g)
+    w_rot, t = x[:3], x[3:]
+    angle = float(np.linalg.norm(w_rot))
+    R = np.eye(3)
+    if angle > 1e-12:
+        k = w_rot / angle
+        Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        R = np.eye(3) + np.sin(angle) * Kx + (1.0 - np.cos(angle)) * Kx @ Kx
+    out = np.eye(4)
+    out[:3, :3] = R
+    out[:3, 3] = centre + t - R @ centre
+    return out
+
+
 def align_in_hand(
     points_G: F64,
     map_points_M: F64,
@@ -123,8 +156,6 @@ def align_in_hand(
     ICP moves the observed points onto the map voxels at the assumed pose: ``T p_G ~ X_GO p_M``,
     so the object held at the true ``X_GO' = T^-1 X_GO``.
     """
-    import open3d as o3d
-
     cfg = config or InHandConfig()
     X_GO = np.asarray(X_GO, dtype=np.float64)
     if X_GO.shape != (4, 4):
@@ -139,20 +170,19 @@ def align_in_hand(
     before = _fitness(P, tree, cfg.fitness_distance_m)
     if len(P) < cfg.min_points:
         return InHandResult(X_GO, False, before, before, 0.0, 0.0, len(P), "too few observed points")
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
-    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt_pts))
-    tgt.normals = o3d.utility.Vector3dVector(tgt_nrm)
-    reg = o3d.pipelines.registration
     T = np.eye(4)
+    centre = tgt_pts.mean(axis=0)
     for d in cfg.distances_m:
-        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=d))
-        crit = reg.ICPConvergenceCriteria(max_iteration=cfg.iterations)
-        T = np.asarray(reg.registration_icp(src, tgt, d, T, est, crit).transformation)
+        for _ in range(cfg.iterations):
+            step = _damped_step(transform_points(T, P), tree, tgt_pts, tgt_nrm, centre, d, cfg.damping)
+            T = step @ T
+            if np.linalg.norm(step[:3, 3]) < 1e-5 and abs(np.trace(step[:3, :3]) - 3.0) < 1e-9:
+                break
     after = _fitness(transform_points(T, P), tree, cfg.fitness_distance_m)
     X_new = invert(T) @ X_GO
     D = invert(X_GO) @ X_new
-    centre = np.asarray(map_points_M, dtype=np.float64).mean(axis=0)
-    dt = float(np.linalg.norm(transform_points(D, centre[None])[0] - centre))
+    c_M = np.asarray(map_points_M, dtype=np.float64).mean(axis=0)
+    dt = float(np.linalg.norm(transform_points(D, c_M[None])[0] - c_M))
     da = float(np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
     if dt > cfg.max_translation_m or da > cfg.max_rotation_rad:
         reason = f"correction too large ({dt * 1e3:.1f} mm, {math.degrees(da):.1f} deg)"

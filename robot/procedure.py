@@ -113,6 +113,10 @@ class ProcedureConfig:
     """Display-grasp candidates checked for feasibility, best first."""
     feasible_pool: int = 80
     """Feasible candidates collected before the pair is chosen among them."""
+    side_display_tilt_deg: float = 0.0
+    """Side grasps are displayed with the approach axis turned this far from ±y of W toward the
+    display camera (deg), so that the object's far side, which faces along the turning axis and is
+    otherwise seen edge-on only, shows too (0: across the camera's view, as in the thesis)."""
     regrasp: RegraspConfig = field(default_factory=RegraspConfig)
     """Uncertainty-based regrasps (Method 2.5) and the confidence map."""
     write_frames_to_events: bool = False
@@ -445,7 +449,9 @@ class ScanProcedure:
         object model at the pose the last place left it, registered to the new cloud; the previous
         cloud with the expected motion as fallback), predicts the gain of the candidates that can
         be picked (Alg. 2) and executes the one of lowest eq. 4.19 cost whose display is reachable.
-        A regrasp that fails ends the regrasps; the scan of the displays before it stands.
+        A regrasp whose pick fails (nothing recorded) is put back and replanned without that grasp
+        (``RegraspConfig.max_failed_regrasps`` times); any other failure ends the regrasps and the
+        scan of the displays before it stands.
         """
         st, rc = self.steps, self.config.regrasp
         assert st.tracker is not None

@@ -498,11 +498,23 @@ class Steps:
         point = np.asarray(self.display_point(), dtype=np.float64)
         return make_pose(R, point - x * p_G_centre[0])
 
-    @staticmethod
-    def display_approach(X_WG: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The default display approach axis of a grasp: down for top-ish grasps, else ±y of W."""
+    def display_approach(self, X_WG: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The default display approach axis of a grasp: down for top-ish grasps, else ±y of W,
+        turned toward the display camera by :attr:`ProcedureConfig.side_display_tilt_deg` (the
+        object's far side, which faces along the turning axis, is then seen too)."""
         a = X_WG[:3, 0]
-        return np.array([0.0, 0.0, -1.0]) if a[2] < -0.5 else np.array([0.0, 1.0 if a[1] >= 0 else -1.0, 0.0])
+        if a[2] < -0.5:
+            return np.array([0.0, 0.0, -1.0])
+        side = np.array([0.0, 1.0 if a[1] >= 0 else -1.0, 0.0])
+        tilt = float(np.deg2rad(self.config.side_display_tilt_deg))
+        z_C = self.cell.cameras()[self.config.display_camera].X_WC[:3, 2]
+        toward = -np.array([z_C[0], z_C[1], 0.0])
+        toward -= (toward @ side) * side
+        n = float(np.linalg.norm(toward))
+        if tilt == 0.0 or n < 1e-6:
+            return side
+        out = np.cos(tilt) * side + np.sin(tilt) * toward / n
+        return out / np.linalg.norm(out)
 
     def bottom_display_approaches(self, tilts_rad: tuple[float, ...]) -> list[NDArray[np.float64]]:
         """Display approach axes that turn a top grasp's object bottom (+x of G) toward the display
