@@ -125,6 +125,10 @@ class ProcedureConfig:
     perpendicular_candidates: int = 1500
     """That search pairs the best-ranked this many filtered candidates (more than Method 2's
     ``max_pair_candidates``: the perpendicular feasible ones may rank low individually)."""
+    side_display_tilt_deg: float = 0.0
+    """Side grasps are displayed with the approach axis turned this far from ±y of W toward the
+    display camera (deg), so that the object's far side, which faces along the turning axis and is
+    otherwise seen edge-on only, shows too (0: across the camera's view, as in the thesis)."""
     regrasp: RegraspConfig = field(default_factory=RegraspConfig)
     """Uncertainty-based regrasps (Method 2.5) and the confidence map."""
     write_frames_to_events: bool = False
@@ -247,6 +251,7 @@ class ScanProcedure:
             st.tracker = CoverageTracker(cloud0, X_WO, cam, self.config.regrasp, self.sink, name, st.geometry)
             X_WG_first, X_WG_second = self._pair(name, cloud0, X_WO)
             writer = self._open_dataset(name)
+            self._initial_observation(writer, cloud0, X_WO)
             _, X_WO = st.display_grasp(name, 0, X_WG_first, X_WO, cloud0, writer, flipped=False)
             cloud1 = self._observe(name)
             X_motion, X_WG_second, _ = st.reregister(name, cloud0, cloud1, X_WG_second)
@@ -469,61 +474,154 @@ class ScanProcedure:
     ) -> None:
         """Method 2.5: while eq. 4.17 fails and the grasp budget allows, display the grasp that adds most.
 
-        Each round re-observes the object, registers it to the previous cloud (the motion the
-        robot expects as prior: the flip of Alg. 3), predicts the gain of feasible candidates
-        (Alg. 2) and executes the one of lowest eq. 4.19 cost.
+        Each round re-observes the object and locates it (:meth:`Steps.locate`: the displays'
+        object model at the pose the last place left it, registered to the new cloud; the previous
+        cloud with the expected motion as fallback), predicts the gain of the candidates that can
+        be picked (Alg. 2) and executes the one of lowest eq. 4.19 cost whose display is reachable.
+        A regrasp whose pick fails (nothing recorded) is put back and replanned without that grasp
+        (``RegraspConfig.max_failed_regrasps`` times); any other failure ends the regrasps and the
+        scan of the displays before it stands.
         """
         st, rc = self.steps, self.config.regrasp
         assert st.tracker is not None
         k = len(writer.meta.grasps)
+        failed_OG: list[NDArray[np.float64]] = []  # regrasps that did not hold, in the object frame
         while rc.enabled and not st.tracker.fully_seen() and k < rc.max_display_grasps:
             try:  # the pair's scan is complete: a regrasp that cannot start ends the regrasps, not the scan
                 cloud = self._observe(name)
-                X_motion = st.register_to(name, cloud_prev, cloud, X_WO_expected @ invert(X_WO_prev))
+                X_WO = st.locate(name, cloud, X_WO_expected, cloud_prev, X_WO_prev)
             except (GraspError, RegistrationError) as exc:
                 self.sink(Failure(name, self.cell.time_s(), f"no regrasp: {exc}", "continue"))
                 return
-            X_WO = X_motion @ X_WO_prev
+            st.extra.setdefault("regrasp_X_WO", []).append(X_WO.tolist())
             try:
-                X = self._best_regrasp(name, cloud, X_WO)
+                X, approach = self._best_regrasp(name, cloud, X_WO, [X_WO @ x for x in failed_OG])
             except NoGraspError as exc:
                 self.sink(Failure(name, self.cell.time_s(), f"no useful regrasp: {exc}", "continue"))
                 return
-            _, X_WO_after = st.display_grasp(name, k, X, X_WO, cloud, writer, flipped=False)
+            n_frames = writer.n_frames
+            try:
+                _, X_WO_after = st.display_grasp(
+                    name, k, X, X_WO, cloud, writer, flipped=False, approach_W=approach
+                )
+            except (GraspError, PlanningError) as exc:  # the pair's scan stands; the object is put back
+                self._put_back(name)
+                retry = writer.n_frames == n_frames and len(failed_OG) < rc.max_failed_regrasps
+                self.sink(
+                    Failure(
+                        name, self.cell.time_s(), f"regrasp failed: {exc}", "retry" if retry else "continue"
+                    )
+                )
+                if not retry:  # frames of it were recorded, or too many failed: the scan ends here
+                    return
+                failed_OG.append(invert(X_WO) @ X)
+                cloud_prev, X_WO_prev, X_WO_expected = cloud, X_WO, X_WO  # the object stays (or is re-found)
+                continue
             cloud_prev, X_WO_prev, X_WO_expected = cloud, X_WO, X_WO_after
             k = len(writer.meta.grasps)
 
-    def _best_regrasp(self, name: str, cloud: PointCloud, X_WO: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The feasible candidate of lowest eq. 4.19 cost with a worthwhile predicted gain."""
+    def _put_back(self, name: str) -> None:
+        """After a failed regrasp: a held object goes back where it was picked (or is let go)."""
         st = self.steps
+        if not self.cell.gripper_state().holding:
+            st.held = None
+            return
+        try:
+            st.put_down(name, st.picked_X)
+        except (ScancellError, ValueError) as exc:
+            self.sink(Failure(name, self.cell.time_s(), f"could not put the object back: {exc}", "continue"))
+            st.release_if_holding()
+
+    def _best_regrasp(
+        self,
+        name: str,
+        cloud: PointCloud,
+        X_WO: NDArray[np.float64],
+        exclude: list[NDArray[np.float64]] | None = None,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(grasp, display approach) of lowest eq. 4.19 cost with a worthwhile predicted gain.
+
+        Candidates that can be picked are predicted (Alg. 2) with their default display and, for
+        top grasps, also with displays that turn the object's bottom toward the camera
+        (:meth:`Steps.bottom_display_approaches`: the camera looks down, so a top grasp's default
+        display, approach down, never shows the bottom); the display pose's IK is then checked in
+        cost order (a quota per display approach), so the pool is not limited to what the default
+        display reaches."""
+        st, rc = self.steps, self.config.regrasp
         assert st.tracker is not None
         st.set_phase(name, "plan_regrasp")
-        cands, scored, feasible = self._feasible_pool(cloud, X_WO)
+        cfg = self.config
+        small = voxel_downsample(cloud, cfg.grasp_voxel_m)
+        cands = generate_candidates(small, cfg.grasp, st.geometry, obstacles=st.stage_obstacles())
+        scored = score_individual(cands, small, cfg.grasp)
+        pick_ok = st.feasible_pick()
+        pts = np.asarray(small.points, dtype=np.float64)
+
+        def near_failed(X_WG: NDArray[np.float64]) -> bool:  # within 15 mm and 25 deg of one that failed
+            return any(
+                float(np.linalg.norm(X_WG[:3, 3] - b[:3, 3])) < 0.015 and float(X_WG[:3, 0] @ b[:3, 0]) > 0.9
+                for b in exclude or ()
+            )
+
+        def ok(X_WG: NDArray[np.float64]) -> bool:
+            return (
+                not near_failed(X_WG) and st.closing_span(pts, X_WG) <= cfg.max_grasp_span_m and pick_ok(X_WG)
+            )
+
+        feasible, _ = self._pool(cands, scored, ok)
         if not feasible:
-            raise NoGraspError("no feasible grasp")
-        idx = np.array(feasible)
+            raise NoGraspError("no grasp can be picked")
+        st.last_scored, st.last_cloud = scored, small  # a failed pick retries among these
+        rows: list[tuple[int, NDArray[np.float64]]] = []
+        extra = st.bottom_display_approaches(tuple(np.deg2rad(rc.bottom_display_tilts_deg)))
+        for i in feasible:
+            a = st.display_approach(cands.X_WG[i])
+            rows.append((i, a))
+            if a[2] < -0.5:  # a top grasp: also shown bottom to the camera
+                rows.extend((i, b) for b in extra)
+        idx = np.array([i for i, _ in rows])
         X = cands.X_WG[idx]
-        approach = np.stack([st.display_pose(x, X_WO)[:3, 0] for x in X])
+        approach = np.stack([a for _, a in rows])
         point = np.asarray(st.display_point(), dtype=np.float64)
         pred = st.tracker.predict(X, X_WO, scored.cost[idx], approach, point)
-        useful = pred.delta_observed >= self.config.regrasp.min_predicted_gain
+        useful = pred.delta_observed >= rc.min_predicted_gain
         if not np.any(useful):
             raise NoGraspError(
-                f"no candidate is predicted to add {self.config.regrasp.min_predicted_gain:.1%}"
+                f"no candidate is predicted to add {rc.min_predicted_gain:.1%} "
+                f"(best {float(pred.delta_observed.max()):.2%} of {len(rows)} displays)"
             )
-        best = int(np.argmin(np.where(useful, pred.additional_cost, np.inf)))
-        st.extra.setdefault("regrasp_predicted_gain", []).append(float(pred.delta_observed[best]))
-        self.sink(
-            GraspsChosen(
-                name,
-                self.cell.time_s(),
-                "regrasp",
-                [X[best]],
-                [float(pred.additional_cost[best])],
-                {"predicted_gain": float(pred.delta_observed[best])},
+        order = np.argsort(np.where(useful, pred.additional_cost, np.inf), kind="stable")
+        checked = 0
+        per_approach: dict[tuple[float, ...], int] = {}  # one unreachable display must not use up the checks
+        quota = max(rc.max_display_checks // 4, 1)
+        for j in order[: int(np.count_nonzero(useful))]:
+            if checked >= rc.max_display_checks:
+                break
+            key = tuple(np.round(approach[j], 2))
+            if per_approach.get(key, 0) >= quota:
+                continue
+            per_approach[key] = per_approach.get(key, 0) + 1
+            checked += 1
+            if not st.display_reachable(X[j], X_WO, approach[j]):
+                continue
+            gain = float(pred.delta_observed[j])
+            st.extra.setdefault("regrasp_predicted_gain", []).append(gain)
+            st.extra.setdefault("regrasp_display_approach", []).append(approach[j].tolist())
+            self.sink(
+                GraspsChosen(
+                    name,
+                    self.cell.time_s(),
+                    "regrasp",
+                    [X[j]],
+                    [float(pred.additional_cost[j])],
+                    {"predicted_gain": gain},
+                )
             )
+            return X[j], approach[j]
+        raise NoGraspError(
+            f"none of the {checked} best regrasps (predicted gain up to "
+            f"{float(pred.delta_observed[useful].max()):.1%}) reaches its display pose"
         )
-        return X[best]
 
     def _perpendicular_pair(
         self, cloud: PointCloud, cands: CandidateSet, known: dict[int, bool], ok: FeasibleFn
@@ -587,17 +685,6 @@ class ScanProcedure:
                 per_direction[d] = per_direction.get(d, 0) + 1
         return feasible, known
 
-    def _feasible_pool(
-        self, cloud: PointCloud, X_WO: NDArray[np.float64]
-    ) -> tuple[CandidateSet, ScoredGrasps, list[int]]:
-        """Candidates on ``cloud``, their Method 2 scores, and the feasible pool."""
-        st, cfg = self.steps, self.config
-        cloud = voxel_downsample(cloud, cfg.grasp_voxel_m)
-        cands = generate_candidates(cloud, cfg.grasp, st.geometry, obstacles=st.stage_obstacles())
-        scored = score_individual(cands, cloud, cfg.grasp)
-        feasible, _ = self._pool(cands, scored, st.feasible_display(X_WO, cloud))
-        return cands, scored, feasible
-
     def _open_dataset(self, name: str) -> ScanDatasetWriter:
         cam = self.cell.cameras()[self.config.display_camera]
         meta = ScanMeta(
@@ -613,6 +700,13 @@ class ScanProcedure:
         )
         self.steps.meta = meta
         return ScanDatasetWriter(self.out_dir / name, meta, overwrite=True)
+
+    @staticmethod
+    def _initial_observation(writer: ScanDatasetWriter, cloud: PointCloud, X_WO: NDArray[np.float64]) -> None:
+        """Store the unoccluded stage cloud grasp 0's ``X_GO`` estimate came from and the ``X_WO``
+        estimate of then (recon corrects grasp 0's offset against it); grey without colours."""
+        colors = cloud.colors if cloud.colors is not None else np.full((len(cloud), 3), 128, np.uint8)
+        writer.set_initial_observation(cloud.points, colors, X_WO)
 
     def _to_output_bin(self, name: str) -> None:
         st = self.steps

@@ -33,8 +33,8 @@ from robot.grasping import ScoredGrasps, generate_candidates, select_stable_gras
 from robot.gripper import WSG50
 from robot.perception import WorkspaceLayout, support_points
 from robot.pointcloud import PointCloud, voxel_downsample
-from robot.registration import register, shift_grasp_if_moved
-from robot.transforms import invert, make_pose
+from robot.registration import RegistrationConfig, RegistrationError, register, shift_grasp_if_moved
+from robot.transforms import invert, make_pose, transform_points
 from robot.world_model import WorldModel
 
 if TYPE_CHECKING:
@@ -504,21 +504,67 @@ class Steps:
         """``X_WO`` of the scan: world-aligned, at the cloud's centroid."""
         return make_pose(np.eye(3), cloud.points.mean(axis=0))
 
-    def display_pose(self, X_WG: NDArray[np.float64], X_WO: NDArray[np.float64]) -> NDArray[np.float64]:
+    def display_pose(
+        self,
+        X_WG: NDArray[np.float64],
+        X_WO: NDArray[np.float64],
+        approach_W: NDArray[np.float64] | None = None,
+    ) -> NDArray[np.float64]:
         """Gripper pose presenting the object held by ``X_WG`` at the display point.
 
         The approach axis points down for top-ish grasps and across the camera's view
         (±y) otherwise, so the wrist turn rotates the object about an axis perpendicular
         to the optical axis; the turn about G's x is left to IK (``free_axis='x'``).
+        ``approach_W`` overrides the approach axis (a regrasp shows a top grasp's object
+        upside down, approach up, so that the camera, which looks down, sees its bottom).
         """
-        a = X_WG[:3, 0]
-        x = np.array([0.0, 0.0, -1.0]) if a[2] < -0.5 else np.array([0.0, 1.0 if a[1] >= 0 else -1.0, 0.0])
+        x = self.display_approach(X_WG) if approach_W is None else np.asarray(approach_W, dtype=np.float64)
+        x = x / np.linalg.norm(x)
         y = np.cross(np.array([0.0, 0.0, 1.0]) if abs(x[2]) < 0.5 else np.array([1.0, 0.0, 0.0]), x)
         y /= np.linalg.norm(y)
         R = np.stack([x, y, np.cross(x, y)], axis=1)
         p_G_centre = (invert(X_WG) @ X_WO)[:3, 3]
         point = np.asarray(self.display_point(), dtype=np.float64)
         return make_pose(R, point - x * p_G_centre[0])
+
+    def display_approach(self, X_WG: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The default display approach axis of a grasp: down for top-ish grasps, else ±y of W,
+        turned toward the display camera by :attr:`ProcedureConfig.side_display_tilt_deg` (the
+        object's far side, which faces along the turning axis, is then seen too)."""
+        a = X_WG[:3, 0]
+        if a[2] < -0.5:
+            return np.array([0.0, 0.0, -1.0])
+        side = np.array([0.0, 1.0 if a[1] >= 0 else -1.0, 0.0])
+        tilt = float(np.deg2rad(self.config.side_display_tilt_deg))
+        z_C = self.cell.cameras()[self.config.display_camera].X_WC[:3, 2]
+        toward = -np.array([z_C[0], z_C[1], 0.0])
+        toward -= (toward @ side) * side
+        n = float(np.linalg.norm(toward))
+        if tilt == 0.0 or n < 1e-6:
+            return side
+        out = np.cos(tilt) * side + np.sin(tilt) * toward / n
+        return out / np.linalg.norm(out)
+
+    def bottom_display_approaches(self, tilts_rad: tuple[float, ...]) -> list[NDArray[np.float64]]:
+        """Display approach axes that turn a top grasp's object bottom (+x of G) toward the display
+        camera: pointing at the camera horizontally, tilted down by each of ``tilts_rad`` (the
+        camera looks down; the bottom stays visible while it faces less than 90° away from it)."""
+        z_C = self.cell.cameras()[self.config.display_camera].X_WC[:3, 2]
+        toward = -np.array([z_C[0], z_C[1], 0.0])
+        n = float(np.linalg.norm(toward))
+        if n < 1e-6:
+            return []
+        toward /= n
+        return [np.cos(t) * toward + np.array([0.0, 0.0, -np.sin(t)]) for t in tilts_rad]
+
+    def display_reachable(
+        self, X_WG: NDArray[np.float64], X_WO: NDArray[np.float64], approach_W: NDArray[np.float64]
+    ) -> bool:
+        """Collision-free IK of the display pose with approach ``approach_W`` for the object held by
+        ``X_WG`` (the pick's own feasibility is checked apart)."""
+        held = self.world.held(X_WG, self.geometry)
+        X_disp = self.display_pose(X_WG, X_WO, approach_W)
+        return self._ik_ok(X_disp, self.home_q, held, free_axis="x") is not None
 
     def display_point(self) -> tuple[float, float, float]:
         cam = self.cell.cameras()[self.config.display_camera]
@@ -534,9 +580,11 @@ class Steps:
         cloud: PointCloud,
         writer: ScanDatasetWriter,
         flipped: bool,
+        approach_W: NDArray[np.float64] | None = None,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Grasp ``k``: pick, display with capture, place (flipped). Retries with next-best grasps.
 
+        ``approach_W`` is the display approach axis (default :meth:`display_approach`).
         Returns the grasp used and the object's pose after the place.
         """
         cfg = self.config
@@ -546,7 +594,24 @@ class Steps:
             if self.pick(name, X, f"display_{k}"):
                 X = self.picked_X  # the grasp as executed (maybe its half-turned twin)
                 X_GO = invert(X) @ X_WO
-                self._display(name, k, X, X_GO, writer)
+                n_before = writer.n_frames
+                try:
+                    self._display(name, k, X, X_GO, writer, approach_W if attempt == 0 else None)
+                except GraspError:
+                    if writer.n_frames > n_before:  # its frames are in the dataset: say what they show
+                        writer.meta.grasps.append(
+                            {
+                                "index": k,
+                                "X_WG": X.tolist(),
+                                "X_GO_estimate": self._measured_offset(k, X_GO).tolist(),
+                                "attempts": attempt + 1,
+                                "completed": False,
+                            }
+                        )
+                    raise
+                X_GO_kinematic = X_GO
+                X_GO = self._measured_offset(k, X_GO)
+                X_WO = X @ X_GO
                 X_place = place_flipped_pose(X, self.geometry, self._turn_centre(X, X_WO)) if flipped else X
                 self.set_phase(name, "place_flipped" if flipped else "place", k)
                 try:
@@ -561,6 +626,8 @@ class Steps:
                         "index": k,
                         "X_WG": X.tolist(),
                         "X_GO_estimate": X_GO.tolist(),
+                        # X_WG^-1 X_WO of the stage estimate, before the display's in-hand correction
+                        "X_GO_kinematic": X_GO_kinematic.tolist(),
                         "X_WG_place": X_place.tolist(),
                         "attempts": attempt + 1,
                     }
@@ -570,6 +637,25 @@ class Steps:
             self.retries += 1
             X = self._alternative(name, X, tried, X_WO)
         raise GraspError(f"display grasp {k} failed {cfg.max_grasp_attempts} times")
+
+    def _measured_offset(self, k: int, X_GO: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Grasp ``k``'s ``X_GO`` as the display measured it (the map's in-hand correction from the
+        first frames, when it was accepted), else the kinematic estimate."""
+        if self.tracker is None:
+            return X_GO
+        res = self.tracker.finish_grasp(k)
+        if res is not None:
+            self.extra.setdefault("inhand_alignment", []).append(
+                {
+                    "grasp": k,
+                    "accepted": res.accepted,
+                    "translation_mm": round(res.translation_m * 1e3, 2),
+                    "rotation_deg": round(float(np.degrees(res.rotation_rad)), 2),
+                    "fitness": [round(res.fitness_before, 3), round(res.fitness_after, 3)],
+                    "reason": res.reason,
+                }
+            )
+        return self.tracker.grasp_offset(k, X_GO)
 
     def _alternative(
         self,
@@ -603,10 +689,11 @@ class Steps:
         X_WG: NDArray[np.float64],
         X_GO: NDArray[np.float64],
         writer: ScanDatasetWriter,
+        approach_W: NDArray[np.float64] | None = None,
     ) -> None:
         cfg = self.config
         self.set_phase(name, "to_display", k)
-        X_disp = self.display_pose(X_WG, X_WG @ X_GO)
+        X_disp = self.display_pose(X_WG, X_WG @ X_GO, approach_W)
         self._sync()
         q_disp = self.planner.centred_wrist(
             self.planner.ik(X_disp, self.cell.joint_positions(), self.held, free_axis="x")
@@ -669,6 +756,42 @@ class Steps:
         res = register(cloud_prev, cloud, X_prior=X_prior)
         self.extra.setdefault("regrasp_registration_fitness", []).append(float(res.fitness))
         return res.X_motion
+
+    def locate(
+        self,
+        name: str,
+        cloud: PointCloud,
+        X_WO_expected: NDArray[np.float64],
+        cloud_prev: PointCloud,
+        X_WO_prev: NDArray[np.float64],
+    ) -> NDArray[np.float64]:
+        """``X_WO`` of the object re-observed as ``cloud`` before a regrasp.
+
+        The object model the displays built (:meth:`CoverageTracker.model_points`: every side, in
+        O at the measured grasp offsets) is placed at ``X_WO_expected`` (the place the robot just
+        made) and registered to ``cloud``: after Alg. 3's flip the stage cameras see faces the
+        previous stage cloud does not hold, the model holds them. When that is rejected (or there
+        is no model), ``cloud_prev`` (at ``X_WO_prev``) is registered with the expected motion as
+        prior, as before."""
+        self.set_phase(name, "reregister")
+        if self.tracker is not None:
+            model = PointCloud(transform_points(X_WO_expected, self.tracker.model_points()))
+            try:
+                res = register(model, cloud, X_prior=np.eye(4))
+            except RegistrationError as exc:
+                self.extra.setdefault("regrasp_registration", []).append({"model": str(exc)})
+            else:
+                # a flipped object may not rest flat (leaning on the stage's edge): 6-DoF from there
+                free_cfg = RegistrationConfig(planar=False, raise_on_reject=False)
+                free = register(model, cloud, free_cfg, X_prior=res.X_motion)
+                if free.reliable and free.target_fitness > res.target_fitness:
+                    res = free
+                self.extra.setdefault("regrasp_registration", []).append(
+                    {"model": True, "fitness": round(float(res.target_fitness), 3), "method": res.method}
+                )
+                return res.X_motion @ X_WO_expected
+        X_motion = self.register_to(name, cloud_prev, cloud, X_WO_expected @ invert(X_WO_prev))
+        return X_motion @ X_WO_prev
 
     def to_output_bin(self, name: str, cloud: PointCloud) -> None:
         """Stable grasp (4.5.1) from the stage, carry to the output bin, release."""
