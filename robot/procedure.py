@@ -229,10 +229,11 @@ class ScanProcedure:
             X_WG_first, X_WG_second = self._pair(name, cloud0, X_WO)
             writer = self._open_dataset(name)
             self._initial_observation(writer, cloud0, X_WO)
-            _, X_WO = st.display_grasp(name, 0, X_WG_first, X_WO, cloud0, writer, flipped=False)
+            X_WO0 = X_WO
+            st.display_grasp(name, 0, X_WG_first, X_WO, cloud0, writer, flipped=False)
             cloud1 = self._observe(name)
             X_motion, X_WG_second, _ = st.reregister(name, cloud0, cloud1, X_WG_second)
-            X_WO = X_motion @ X_WO
+            X_WO = X_motion @ X_WO0  # the motion is cloud0's (the in-hand push of grasp 0 included)
             X_WO_before = X_WO
             _, X_WO = st.display_grasp(
                 name, 1, X_WG_second, X_WO, cloud1, writer, flipped=self.config.place_flipped
