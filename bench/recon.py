@@ -45,7 +45,7 @@ from PIL import Image
 
 from bench.objects import object_sources
 from bench.report import write_results
-from recon.dataset import ScanDataset, read_matrix
+from recon.dataset import ScanDataset, read_initial_observation, read_matrix
 from recon.mesh import load_mesh
 from recon.metrics import MetricsConfig, evaluate
 from recon.pipeline import reconstruct
@@ -169,77 +169,91 @@ def _mass(label: str, source: str) -> float | None:
     return None
 
 
-def write_initial_observation(cfg: Any, dataset_dir: Path) -> int:
-    """The object on the stage before the pick, as the stage cameras (and the scan camera) see
-    it, into ``dataset_dir/initial_observation.npz`` (recon.tracking.initial_observation).
+def _grasp_plans() -> list[tuple[str, Any]]:
+    """(kind, grasp) for the scripted capture, tried in turn: its top grasp, then rim grasps
+    (recon.identification.rim_grasp) in RIM_AZIMUTHS_RAD, for objects a centred top grasp cannot hold."""
+    from recon.identification import RIM_AZIMUTHS_RAD, rim_grasp
 
-    The scripted capture is deterministic (same seed: same placement, settle and depth noise),
-    so a fresh cell in the state before its pick gives the observation its grasp's ``X_GO``
-    estimate stands for. Points: back-projected depth inside the stage top's footprint (less its
-    rim) above the top, no ground-truth segmentation. Returns the number of points.
-    """
-    from recon.dataset import write_initial_observation
-    from robot.sim.scripted_capture import ScriptedCapture
+    def rim(azimuth: float) -> Any:
+        def grasp(
+            asset: Any, X_WO: np.ndarray, cfg: Any, max_opening_m: float, finger_length_m: float
+        ) -> Any:
+            return rim_grasp(asset, X_WO, cfg.cell.scene.gripper, 0.02, azimuth)
 
-    cap = ScriptedCapture(cfg)
-    try:
-        scene = cap.cell.config.scene
-        cams = cap.cell.cameras()
-        cx, cy = scene.stage_center_xy_m
-        sx, sy, top = scene.stage_size_m
-        margin = scene.stage_rim_m[1] + 0.002
-        pts, cols = [], []
-        for name in [c.name for c in scene.stage_cameras] + [cfg.camera]:
-            f = cap.cell.capture(name)
-            K, X_WC = np.asarray(cams[name].K), np.asarray(cams[name].X_WC)
-            vs, us = np.nonzero(f.depth_m > 0)
-            z = f.depth_m[vs, us].astype(np.float64)
-            p = transform_points(
-                X_WC, np.stack([(us - K[0, 2]) * z / K[0, 0], (vs - K[1, 2]) * z / K[1, 1], z], 1)
-            )
-            ok = (
-                (np.abs(p[:, 0] - cx) < sx / 2 - margin)
-                & (np.abs(p[:, 1] - cy) < sy / 2 - margin)
-                & (p[:, 2] > top + 0.003)
-            )
-            pts.append(p[ok])
-            cols.append(f.rgb[vs[ok], us[ok]])
-        P = np.concatenate(pts).astype(np.float32)
-        write_initial_observation(dataset_dir, P, np.concatenate(cols), cap.X_WO_placed)
-        return len(P)
-    finally:
-        cap.close()
+        grasp.kind = "rim"  # type: ignore[attr-defined]
+        return grasp
+
+    return [("top", None), *[(f"rim_{np.degrees(a):.0f}", rim(a)) for a in RIM_AZIMUTHS_RAD]]
 
 
 def run_object(
-    label: str, source: str, work: Path, samples: int, capture_hz: float, initial: bool = True
+    label: str,
+    source: str,
+    work: Path,
+    samples: int,
+    capture_hz: float,
+    initial: bool = True,
+    renders: Path | None = None,
 ) -> dict[str, Any]:
-    """Capture, reconstruct and score one object (a mesh of unknown mass: bench.objects.DEFAULT_DENSITY_KG_M3)."""
+    """Capture, reconstruct and score one object (a mesh of unknown mass: bench.objects.DEFAULT_DENSITY_KG_M3).
+
+    The scripted capture records the stage observation before the pick (``initial_observation.npz``)
+    unless ``initial`` is false; a grasp that fails (GraspError / PlanningError) is retried with the
+    next of :func:`_grasp_plans`."""
     from bench.objects import DEFAULT_DENSITY_KG_M3
+    from robot.errors import GraspError, PlanningError
     from robot.sim.scripted_capture import ScriptedCaptureConfig, run_scripted_capture
 
     mass = _mass(label, source)
     density = DEFAULT_DENSITY_KG_M3 if mass is None and Path(source).exists() else None
-
-    def config() -> ScriptedCaptureConfig:
-        return ScriptedCaptureConfig(
-            object_source=source,
-            depth_noise=True,
-            capture_hz=capture_hz,
-            mass_kg=mass,
-            density_kg_m3=density,
-        )
-
-    cap = run_scripted_capture(config(), work / f"scan_{label}", overwrite=True)
-    n_init = write_initial_observation(config(), cap.dataset_dir) if initial else 0
-    row = score_dataset(label, cap.dataset_dir, source, work, samples)
+    cfg = ScriptedCaptureConfig(
+        object_source=source,
+        depth_noise=True,
+        capture_hz=capture_hz,
+        mass_kg=mass,
+        density_kg_m3=density,
+        initial_observation=initial,
+    )
+    failures = []
+    for kind, grasp in _grasp_plans():
+        try:
+            cap = run_scripted_capture(cfg, work / f"scan_{label}", overwrite=True, grasp=grasp)
+            break
+        except (GraspError, PlanningError) as exc:
+            failures.append(f"{kind}: {exc}")
+    else:
+        raise GraspError(f"no scripted grasp could scan {label} ({'; '.join(failures)})")
+    row = score_dataset(label, cap.dataset_dir, source, work, samples, renders)
     row["capture_wall_s"] = float(cap.wall_s)
-    row["initial_points"] = n_init
+    row["grasp_kind"] = kind
+    if failures:
+        row["grasp_failures"] = failures
+    init = read_initial_observation(cap.dataset_dir)
+    row["initial_points"] = 0 if init is None else len(init[0])
     return row
 
 
-def score_dataset(label: str, dataset: Path, source: str, work: Path, samples: int) -> dict[str, Any]:
-    """Reconstruct a recorded ScanDataset (with ground truth) and score it against ``source``."""
+def render_comparison(
+    label: str, out: Path, reference: trimesh.Trimesh, X_ref_recon: Any, row: dict[str, Any], renders: Path
+) -> Path:
+    """``renders/<label>.png``: the textured reconstruction (placed by the metrics' alignment) below its reference."""
+    from recon.preview import mesh_comparison
+
+    vis = sorted((out / "texture").glob("*.obj"))
+    rec = trimesh.load(vis[0], force="mesh") if vis else load_mesh(out / "mesh/mesh.ply")
+    rec.apply_transform(np.asarray(X_ref_recon))
+    title = (
+        f"{label}: Chamfer {row['chamfer_mm']:.2f} mm, F1@1mm {row['fscore_1mm']:.3f}, "
+        f"volume IoU {row['volume_iou'] or float('nan'):.3f}"
+    )
+    return mesh_comparison(reference, rec, renders / f"{label}.png", title)
+
+
+def score_dataset(
+    label: str, dataset: Path, source: str, work: Path, samples: int, renders: Path | None = None
+) -> dict[str, Any]:
+    """Reconstruct a recorded ScanDataset (with ground truth) and score it against ``source``
+    (and, with ``renders``, picture it beside the reference: :func:`render_comparison`)."""
     ds = ScanDataset(dataset)
     if not ds.has_ground_truth():
         raise ValueError(f"{dataset}: no ground truth (ground_truth/ob_in_world) to score tracking against")
@@ -277,6 +291,8 @@ def score_dataset(label: str, dataset: Path, source: str, work: Path, samples: i
         row["grasp_alignment"] = align
     row.update(texture_error(ds, out, ref, T))
     row.update(mask_ious(ds, out))
+    if renders is not None:
+        row["render"] = str(render_comparison(label, out, ref, scores["X_ref_recon"], row, renders))
     row["watertight"] = bool(res.report["watertight"])
     row["recon_wall_s"] = float(res.report["recon_wall_s"])
     row.update({f"wall_{k}_s": float(v) for k, v in res.report["stage_wall_s"].items()})
@@ -306,6 +322,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--samples", type=int, default=1_000_000, help="surface samples per mesh")
     ap.add_argument("--capture-hz", type=float, default=30.0)
     ap.add_argument("--work", type=Path, default=None, help="keep scans and runs here (default: a temp dir)")
+    ap.add_argument(
+        "--renders",
+        type=Path,
+        default=None,
+        help="folder for <object>.png (reconstruction beside its reference) and contact_sheet_<json stem>.png "
+        "(default: recon_renders/ beside --json)",
+    )
+    ap.add_argument("--no-renders", action="store_true", help="no pictures")
     args = ap.parse_args(argv)
     datasets = []
     for spec in args.dataset:
@@ -322,6 +346,7 @@ def main(argv: list[str] | None = None) -> None:
         if missing:
             ap.error(f"--only: no object named {', '.join(sorted(missing))}")
         objs = [(label, src) for label, src in objs if label in keep]
+    renders = None if args.no_renders else (args.renders or args.json.parent / "recon_renders")
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_recon_") as tmp:
         work = args.work or Path(tmp)
@@ -330,7 +355,9 @@ def main(argv: list[str] | None = None) -> None:
             print(f"== {label}", flush=True)
             try:
                 rows.append(
-                    run_object(label, source, work, args.samples, args.capture_hz, not args.no_initial)
+                    run_object(
+                        label, source, work, args.samples, args.capture_hz, not args.no_initial, renders
+                    )
                 )
             except Exception as exc:
                 rows.append({"object": label, "error": f"{type(exc).__name__}: {exc}"})
@@ -338,7 +365,7 @@ def main(argv: list[str] | None = None) -> None:
         for label, d, ref in datasets:
             print(f"== {label} ({d})", flush=True)
             try:
-                rows.append(score_dataset(label, d, ref, work, args.samples))
+                rows.append(score_dataset(label, d, ref, work, args.samples, renders))
             except Exception as exc:
                 rows.append({"object": label, "error": f"{type(exc).__name__}: {exc}"})
             print(rows[-1], flush=True)
@@ -351,6 +378,12 @@ def main(argv: list[str] | None = None) -> None:
         "mask_iou_gripper": 0.97,
         "recon_wall_s": 60.0,
     }
+    pictures = [Path(r["render"]) for r in rows if r.get("render")]
+    if renders is not None and pictures:
+        from recon.preview import image_grid
+
+        sheet = image_grid(pictures, renders / f"contact_sheet_{args.json.stem}.png")
+        print(f"renders: {renders}/<object>.png, {sheet}", flush=True)
     write_results(args.json, "recon", {"objects": rows, "targets": targets}, rows)
 
 

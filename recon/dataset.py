@@ -8,7 +8,8 @@ Layout::
     depth/000000.png   uint16 depth in millimetres (0 = invalid)
     frames.jsonl       one JSON object per frame (time, q, X_WG, gripper width, grasp, phase)
     initial_observation.npz   optional: the object on the stage before grasp 0 (points_W, colors,
-                       X_WO_estimate), the observation grasp 0's X_GO estimate came from
+                       X_WO_estimate, optional origins_W), the observation grasp 0's X_GO
+                       estimate came from
     masks/ gripper_masks/ ob_in_cam/      written by recon
     ground_truth/      simulator only: ob_in_world/000000.txt, masks/, gripper_masks/
 
@@ -45,11 +46,17 @@ INITIAL_OBSERVATION = "initial_observation.npz"
 
 
 def write_initial_observation(
-    folder: Path | str, points_W: NDArray[Any], colors: NDArray[Any], X_WO_estimate: NDArray[Any]
+    folder: Path | str,
+    points_W: NDArray[Any],
+    colors: NDArray[Any],
+    X_WO_estimate: NDArray[Any],
+    origins_W: NDArray[Any] | None = None,
 ) -> Path:
     """Write ``initial_observation.npz`` into ``folder``: the object as the cell saw it before
     grasp 0, in W (metres), with its colours (uint8) and ``X_WO_estimate``, the 4x4 pose the
-    estimate gave the object then (so that grasp 0's ``X_GO_estimate = X_WG^-1 X_WO_estimate``)."""
+    estimate gave the object then (so that grasp 0's ``X_GO_estimate = X_WG^-1 X_WO_estimate``);
+    optionally ``origins_W`` (N, 3), the centre of the camera that saw each point (the space
+    between them was free then: see :func:`read_initial_rays`)."""
     P = np.asarray(points_W, dtype=np.float32)
     C = np.asarray(colors)
     X = np.asarray(X_WO_estimate, dtype=np.float64)
@@ -58,11 +65,36 @@ def write_initial_observation(
             f"initial observation: expected points_W (N, 3), colors (N, 3) and a 4x4 X_WO_estimate, "
             f"got {P.shape}, {C.shape}, {X.shape}"
         )
+    arrays: dict[str, Any] = {"points_W": P, "colors": C.astype(np.uint8), "X_WO_estimate": X}
+    if origins_W is not None:
+        Og = np.asarray(origins_W, dtype=np.float32)
+        if Og.shape != P.shape:
+            raise DatasetError(f"initial observation: origins_W {Og.shape} does not match points_W {P.shape}")
+        arrays["origins_W"] = Og
     path = Path(folder) / INITIAL_OBSERVATION
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, points_W=P, colors=C.astype(np.uint8), X_WO_estimate=X)
+    np.savez_compressed(tmp, **arrays)
     tmp.replace(path)
     return path
+
+
+def read_initial_rays(folder: Path | str) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """``(points_W, origins_W)`` of the initial observation (finite ones), or None where the dataset
+    has no initial observation or it was written without camera origins."""
+    path = Path(folder) / INITIAL_OBSERVATION
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as z:
+            if "origins_W" not in z.files:
+                return None
+            P, Og = np.asarray(z["points_W"]), np.asarray(z["origins_W"])
+    except (OSError, KeyError, ValueError) as exc:
+        raise DatasetError(f"{path}: not a readable initial observation ({exc})") from exc
+    if P.shape != Og.shape or P.ndim != 2 or P.shape[1] != 3:
+        raise DatasetError(f"{path}: origins_W {Og.shape} does not match points_W {P.shape}")
+    ok = np.all(np.isfinite(P), axis=1) & np.all(np.isfinite(Og), axis=1)
+    return P[ok].astype(np.float64), Og[ok].astype(np.float64)
 
 
 def read_initial_observation(
@@ -291,12 +323,16 @@ class ScanDatasetWriter:
         return i
 
     def set_initial_observation(
-        self, points_W: NDArray[Any], colors: NDArray[Any], X_WO_estimate: NDArray[Any]
+        self,
+        points_W: NDArray[Any],
+        colors: NDArray[Any],
+        X_WO_estimate: NDArray[Any],
+        origins_W: NDArray[Any] | None = None,
     ) -> None:
         """Store the object's observation before grasp 0 (see :func:`write_initial_observation`)."""
         if self._closed:
             raise DatasetError(f"{self.root}: writer already closed")
-        write_initial_observation(self.stage, points_W, colors, X_WO_estimate)
+        write_initial_observation(self.stage, points_W, colors, X_WO_estimate, origins_W)
 
     def close(self) -> Path:
         """Finish writing, mark complete and move the folder into place. Returns the dataset root."""

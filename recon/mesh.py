@@ -121,11 +121,20 @@ def _close(mesh: trimesh.Trimesh, keep_largest: bool) -> trimesh.Trimesh:
             mesh = max(parts, key=lambda p: len(p.faces))
     if not mesh.is_watertight:
         trimesh.repair.fill_holes(mesh)
-    trimesh.repair.fix_normals(mesh)
+    _orient(mesh)
     if not mesh.is_watertight:
         mesh = _via_manifold(mesh)
-        trimesh.repair.fix_normals(mesh)
+        _orient(mesh)
     return mesh
+
+
+def _orient(mesh: trimesh.Trimesh) -> None:
+    """Consistent winding, normals outward. Marching cubes and the decimation keep a consistent
+    winding, so the (slow: ~3 s per call on 100k faces) traversal of ``fix_winding`` runs only
+    where the check fails; the inversion test (signed volume) is cheap."""
+    if not mesh.is_winding_consistent:
+        trimesh.repair.fix_winding(mesh)
+    trimesh.repair.fix_inversion(mesh)
 
 
 def _decimate(mesh: trimesh.Trimesh, target: int) -> tuple[trimesh.Trimesh, dict[str, Any]]:

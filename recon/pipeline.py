@@ -34,14 +34,21 @@ from PIL import Image
 
 from recon.backends import BACKENDS, FusionInput
 from recon.backends.tsdf import TSDFConfig
-from recon.dataset import INITIAL_OBSERVATION, ScanDataset, read_matrix, write_matrix
+from recon.dataset import (
+    INITIAL_OBSERVATION,
+    ScanDataset,
+    read_initial_observation,
+    read_initial_rays,
+    read_matrix,
+    write_matrix,
+)
 from recon.mesh import MeshConfig, build_mesh, load_mesh
 from recon.prompts import Prompt, segment_with_prompts
 from recon.segmentation import Segmenter, SegmenterConfig, gripper_volume_O
 from recon.texture import TextureConfig, bake, write_visual
 from recon.tracking import Tracker, TrackerConfig, has_kinematics
 from robot.errors import DatasetError
-from robot.transforms import invert
+from robot.transforms import invert, transform_points
 
 Progress = Callable[[float, str], None]
 STAGES = ("segmentation", "tracking", "fusion", "mesh", "texture")
@@ -269,15 +276,38 @@ def reconstruct(
     def fusion_stage(d: Path) -> dict[str, Any]:
         section = asdict(cfg.tsdf) if cfg.backend == "tsdf" else {}
         backend = BACKENDS.create(cfg.backend, **section)
+        # the tsdf backend fuses at most max_frames evenly spaced frames: decode only those
+        # (the PNG decode of every frame was ~a third of the stage)
+        use = (
+            sorted(set(np.linspace(0, n - 1, min(n, cfg.tsdf.max_frames)).round().astype(int).tolist()))
+            if cfg.backend == "tsdf"
+            else list(range(n))
+        )
         vols = []
         if kin:
             X_CW = invert(ds.X_WC)
             vols = [
-                gripper_volume_O(invert(X) @ X_CW @ r.X_WG_array, r.gripper_width_m)
-                for X, r in zip(X_CO, ds.records, strict=True)
+                gripper_volume_O(
+                    invert(X_CO[i]) @ X_CW @ ds.records[i].X_WG_array, ds.records[i].gripper_width_m
+                )
+                for i in use
             ]
+        rays = None
+        if kin and (run.info.get("tracking", {}).get("initial_alignment") or {}).get("applied"):
+            # the tracked O is the initial observation's (tracking re-estimated grasp 0 from it)
+            got, init = read_initial_rays(ds.root), read_initial_observation(ds.root)
+            if got is not None and init is not None:
+                X_OW = invert(init[2])
+                rays = (transform_points(X_OW, got[0]), transform_points(X_OW, got[1]))
         inputs = FusionInput(
-            ds.K, [ds.rgb(i) for i in range(n)], [ds.depth(i) for i in range(n)], objs, grips, X_CO, vols
+            ds.K,
+            [ds.rgb(i) for i in use],
+            [ds.depth(i) for i in use],
+            [objs[i] for i in use],
+            [grips[i] for i in use],
+            [X_CO[i] for i in use],
+            vols,
+            rays,
         )
         res = backend.reconstruct(inputs, progress=run._sub)
         trimesh.Trimesh(res.vertices, res.faces, vertex_colors=res.vertex_colors, process=False).export(

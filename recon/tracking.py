@@ -121,6 +121,11 @@ class TrackerConfig:
     """An inlier of a grasp alignment's score also agrees in colour to this (mean |RGB|, 0-1)."""
     align_min_fitness: float = 0.15
     """A grasp alignment whose inlier fraction is below this is not applied."""
+    align_global_below: float = 0.6
+    """The global (FPFH + RANSAC) candidate is searched only when the ICP from the prior scores
+    below this inlier fraction (colour-consistent): the search was ~23 s of the bowl's 213 s
+    run under load, and the final alignments it could replace scored 0.74-0.83 on single-grasp
+    scans where the prior was right within a few mm (0.30 on a loop regrasp: it still runs there)."""
     initial_observation: bool = True
     """Where the dataset has the object's initial observation (``initial_observation.npz``:
     the stage cloud that grasp 0's ``X_GO`` estimate was made from, points in W and the
@@ -314,33 +319,34 @@ def register_partial(
 
     T_icp = refine(np.eye(4))
     best, how, fit = T_icp, "icp", score(T_icp)
-    try:
-        o3d.utility.random.seed(0)
-        kd = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * v, max_nn=100)
-        fpfh: Any = reg.compute_fpfh_feature  # its stub wants `indices`; omitted means every point
-        fs = fpfh(src, kd)
-        ft = fpfh(tgt, kd)
-        glob = reg.registration_ransac_based_on_feature_matching(
-            src,
-            tgt,
-            fs,
-            ft,
-            True,
-            3 * v,
-            reg.TransformationEstimationPointToPoint(False),
-            3,
-            [
-                reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-                reg.CorrespondenceCheckerBasedOnDistance(3 * v),
-            ],
-            reg.RANSACConvergenceCriteria(100000, 0.999),
-        )
-        T_glob = refine(np.asarray(glob.transformation))
-        fit_glob = score(T_glob)
-        if fit_glob > fit + config.align_global_margin:
-            best, how, fit = T_glob, "global", fit_glob
-    except RuntimeError:  # too few points for features
-        pass
+    if fit < config.align_global_below:
+        try:
+            o3d.utility.random.seed(0)
+            kd = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * v, max_nn=100)
+            fpfh: Any = reg.compute_fpfh_feature  # its stub wants `indices`; omitted means every point
+            fs = fpfh(src, kd)
+            ft = fpfh(tgt, kd)
+            glob = reg.registration_ransac_based_on_feature_matching(
+                src,
+                tgt,
+                fs,
+                ft,
+                True,
+                3 * v,
+                reg.TransformationEstimationPointToPoint(False),
+                3,
+                [
+                    reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+                    reg.CorrespondenceCheckerBasedOnDistance(3 * v),
+                ],
+                reg.RANSACConvergenceCriteria(100000, 0.999),
+            )
+            T_glob = refine(np.asarray(glob.transformation))
+            fit_glob = score(T_glob)
+            if fit_glob > fit + config.align_global_margin:
+                best, how, fit = T_glob, "global", fit_glob
+        except RuntimeError:  # too few points for features
+            pass
     # final step on the finer clouds; coloured where asked or where the geometry leaves a
     # direction free (a can's axis, a box seen on one or two faces)
     fsrc, ftgt = fine if fine is not None else (src, tgt)

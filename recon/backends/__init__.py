@@ -39,6 +39,9 @@ class FusionInput:
     gripper_volumes_O: list[Callable[[NDArray[np.float64]], NDArray[np.bool_]]] = field(default_factory=list)
     """Per frame, a test ``inside(p_O (N, 3)) -> (N,) bool`` of the gripper's volume in O
     (known to be empty of object), or an empty list when unknown."""
+    free_rays_O: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+    """``(points, origins)`` (N, 3) in O of rays seen free up to a surface point before the scan
+    (the object on the stage, seen from above where the palm later covers it), or None."""
 
 
 @dataclass

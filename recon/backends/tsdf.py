@@ -59,8 +59,9 @@ class TSDFConfig:
     """Carve free space and close the unseen space (watertight field)."""
     retire_trunc: float = 3.0
     """A voxel carved this many truncation distances in front of a surface is not visited again."""
-    gripper_every: int = 6
-    """Carve the gripper's own volume on every this many fused frames (it barely moves in O)."""
+    gripper_every: int = 20
+    """Carve the gripper's own volume on every this many fused frames (held rigidly, it barely
+    moves in O; each test costs a transform of the active grid: 6 was ~20 % of the stage)."""
     carve_no_return: bool = False
     """Also carve along pixels with no depth return away from the object mask (safe where the
     background is out of range; off by default, since drop-outs on the object would carve it)."""
@@ -68,6 +69,38 @@ class TSDFConfig:
     """Pixels with no depth return within this distance of the object mask are not carved."""
     max_voxels: int = 6_000_000
     """Refuse grids larger than this."""
+    ray_carve: bool = True
+    """Carve the free space along ``FusionInput.free_rays_O`` (the stage observation before the
+    pick: it sees into a mug's opening that the palm covers during the display)."""
+    ray_carve_gap_m: float = 0.003
+    """The last stretch (m) of each such ray before its surface point is left uncarved (noise,
+    the residual misalignment of the two observations)."""
+    ray_chunk: int = 2048
+    """Rays carved per vectorised chunk (memory: chunk x steps x 3 floats)."""
+
+
+def carve_rays(
+    points: F64, origins: F64, origin: F64, vox: float, shape: tuple[int, int, int], gap_m: float, chunk: int
+) -> NDArray[np.int64]:
+    """Flat indices of the grid voxels (centres ``origin + ijk * vox``) that rays from ``origins`` to
+    ``points`` cross before their last ``gap_m``: sampled every 0.7 voxel back from each point,
+    as far as the grid's diagonal."""
+    d = np.asarray(origins, np.float64) - np.asarray(points, np.float64)
+    length = np.linalg.norm(d, axis=1)
+    keep = length > gap_m
+    P, u, length = np.asarray(points)[keep], d[keep] / length[keep, None], length[keep]
+    reach = float(np.linalg.norm(np.asarray(shape) * vox))
+    s = np.arange(gap_m, reach, 0.7 * vox)
+    dims = np.asarray(shape)
+    hit = np.zeros(int(np.prod(shape)), bool)
+    for a in range(0, len(P), chunk):
+        q = P[a : a + chunk, None, :] + u[a : a + chunk, None, :] * s[None, :, None]
+        ok = s[None, :] < length[a : a + chunk, None]
+        ijk = np.rint((q - origin) / vox).astype(np.int64)
+        ok &= np.all((ijk >= 0) & (ijk < dims), axis=2)
+        g = ijk[ok]
+        hit[np.ravel_multi_index((g[:, 0], g[:, 1], g[:, 2]), shape)] = True
+    return np.flatnonzero(hit)
 
 
 def _largest_cluster(P: F64, cell_m: float) -> F64:
@@ -189,6 +222,11 @@ class TSDFBackend:
                     retired[active[ing]] = weight[active[ing]] == 0
                 active = active[~retired[active]]
             report((step + 1) / len(idx), f"fusing frame {step + 1}/{len(idx)}")
+        ray_carved = 0
+        if c.carve and c.ray_carve and inputs.free_rays_O is not None and len(inputs.free_rays_O[0]):
+            hit = carve_rays(*inputs.free_rays_O, origin, vox, shape, c.ray_carve_gap_m, c.ray_chunk)
+            free[hit] += 1
+            ray_carved = int((weight[hit] == 0).sum())
         seen = weight > 0
         field = np.ones(N, np.float32)
         field[seen] = tsdf[seen] / weight[seen]
@@ -216,6 +254,7 @@ class TSDFBackend:
             "frames_fused": len(idx),
             "seen_voxels": int(seen.sum()),
             "free_voxels": int((free > 0).sum()),
+            "ray_carved_unseen_voxels": ray_carved,
             "wall_s": time.perf_counter() - t0,
         }
         return BackendResult(

@@ -38,6 +38,10 @@ from robot.sim.scene import stage_pose
 from robot.transforms import invert, make_pose, transform_points
 
 Progress = Callable[[float, str], None]
+GraspFn = Callable[
+    [ObjectAsset, NDArray[np.float64], "ScriptedCaptureConfig", float, float], NDArray[np.float64]
+]
+"""``(asset, X_WO, cfg, max_opening_m, finger_length_m) -> X_WG``: how the script grasps (see :func:`top_grasp`)."""
 
 
 @dataclass
@@ -70,6 +74,9 @@ class ScriptedCaptureConfig:
     """The simulated cell."""
     contact_sheet_frames: int = 8
     """Frames shown on the contact sheet."""
+    initial_observation: bool = True
+    """Record the object on the stage before the pick (stage cameras and the scan camera) into the
+    dataset's ``initial_observation.npz`` (recon.dataset.write_initial_observation)."""
 
 
 @dataclass
@@ -125,7 +132,10 @@ class ScriptedCapture:
     :func:`run_scripted_capture` runs them in order; benchmarks call them one by one.
     """
 
-    def __init__(self, cfg: ScriptedCaptureConfig, progress: Progress | None = None) -> None:
+    def __init__(
+        self, cfg: ScriptedCaptureConfig, progress: Progress | None = None, grasp: GraspFn | None = None
+    ) -> None:
+        """``grasp``: how to grasp the object on the stage (default :func:`top_grasp`)."""
         self.cfg = cfg
         self.report: Progress = progress or (lambda f, s: None)
         self.report(0.0, "preparing object")
@@ -138,7 +148,7 @@ class ScriptedCapture:
             cell_cfg.depth_noise[cfg.camera].enabled = cfg.depth_noise
         self.X_WO_placed = stage_pose(cell_cfg.scene, self.asset)
         self.geometry = cell_cfg.scene.gripper
-        self.X_WG_grasp = top_grasp(
+        self.X_WG_grasp = (grasp or top_grasp)(
             self.asset, self.X_WO_placed, cfg, self.geometry.max_opening_m, self.geometry.finger_length_m
         )
         self.X_WG_pre = self.X_WG_grasp.copy()
@@ -159,6 +169,42 @@ class ScriptedCapture:
         self.t_start = self.cell.time_s()
         self.held: HeldObject | None = None
         self.X_GO: NDArray[np.float64] | None = None
+        self.grasp_kind = "top" if grasp is None else getattr(grasp, "kind", "custom")
+        self.initial: tuple[NDArray[np.float32], NDArray[np.uint8], NDArray[np.float32]] | None = (
+            self.observe_stage() if cfg.initial_observation else None
+        )
+
+    def observe_stage(self) -> tuple[NDArray[np.float32], NDArray[np.uint8], NDArray[np.float32]]:
+        """The object on the stage now, as the stage cameras and the scan camera see it: points in
+        W (back-projected depth above the stage top, inside its footprint less the rim; no
+        ground-truth segmentation), their colours and the centre of the camera that saw each."""
+        scene = self.cell.config.scene
+        cams = self.cell.cameras()
+        cx, cy = scene.stage_center_xy_m
+        sx, sy, top = scene.stage_size_m
+        margin = scene.stage_rim_m[1] + 0.002
+        pts, cols, origins = [], [], []
+        for name in dict.fromkeys([c.name for c in scene.stage_cameras] + [self.cfg.camera]):
+            f = self.cell.capture(name)
+            K, X_WC = np.asarray(cams[name].K), np.asarray(cams[name].X_WC)
+            vs, us = np.nonzero(f.depth_m > 0)
+            z = f.depth_m[vs, us].astype(np.float64)
+            p = transform_points(
+                X_WC, np.stack([(us - K[0, 2]) * z / K[0, 0], (vs - K[1, 2]) * z / K[1, 1], z], 1)
+            )
+            ok = (
+                (np.abs(p[:, 0] - cx) < sx / 2 - margin)
+                & (np.abs(p[:, 1] - cy) < sy / 2 - margin)
+                & (p[:, 2] > top + 0.003)
+            )
+            pts.append(p[ok])
+            cols.append(f.rgb[vs[ok], us[ok]])
+            origins.append(np.broadcast_to(X_WC[:3, 3], (int(ok.sum()), 3)))
+        return (
+            np.concatenate(pts).astype(np.float32),
+            np.concatenate(cols).astype(np.uint8),
+            np.concatenate(origins).astype(np.float32),
+        )
 
     def close(self) -> None:
         """Free the simulator and its renderer."""
@@ -232,7 +278,7 @@ class ScriptedCapture:
                     "index": 0,
                     "X_WG": self.X_WG_grasp.tolist(),
                     "X_GO_estimate": self.X_GO.tolist(),
-                    "kind": "top",
+                    "kind": self.grasp_kind,
                 }
             ],
             extra={
@@ -246,6 +292,10 @@ class ScriptedCapture:
             },
         )
         writer = ScanDatasetWriter(out, meta, overwrite=overwrite)
+        if self.initial is not None:
+            # the X_GO estimate above stands for this pose (the script placed the object there)
+            P, C, Og = self.initial
+            writer.set_initial_observation(P, C, self.X_WO_placed, origins_W=Og)
         verts = np.asarray(asset.mesh.vertices)
         sample = verts[np.linspace(0, len(verts) - 1, num=min(len(verts), 400)).astype(int)]
         ref_G: list[NDArray[np.float64]] = []
@@ -316,11 +366,13 @@ def run_scripted_capture(
     out_dir: Path | str,
     progress: Progress | None = None,
     overwrite: bool = False,
+    grasp: GraspFn | None = None,
 ) -> CaptureResult:
-    """Run the scripted scan and write a ScanDataset at ``out_dir`` (plus ``contact_sheet.png`` inside)."""
+    """Run the scripted scan and write a ScanDataset at ``out_dir`` (plus ``contact_sheet.png`` inside);
+    ``grasp`` as in :class:`ScriptedCapture`."""
     wall0 = time.perf_counter()
     out = Path(out_dir)
-    cap = ScriptedCapture(cfg, progress)
+    cap = ScriptedCapture(cfg, progress, grasp=grasp)
     try:
         cap.pick()
         sweep = cap.to_display()

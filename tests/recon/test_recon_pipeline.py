@@ -148,11 +148,28 @@ def test_bad_input_names_the_frame_and_resumes_after_fix(scan_dir: Path, tmp_pat
         reconstruct(ds_dir, out, fast_config())
 
 
-def _linked_copy(scan_dir: Path, dst: Path) -> Path:
+def _linked_copy(scan_dir: Path, dst: Path, skip: tuple[str, ...] = ()) -> Path:
     dst.mkdir()
     for p in scan_dir.iterdir():
-        (dst / p.name).symlink_to(p.resolve())
+        if p.name not in skip:
+            (dst / p.name).symlink_to(p.resolve())
     return dst
+
+
+def test_scripted_capture_records_the_stage_observation(scan_dir: Path, recon_run: ReconResult) -> None:
+    """The capture's own initial observation: object points above the stage, each with the
+    centre of the camera that saw it, near the true object; tracking registered grasp 0 to it."""
+    from recon.dataset import read_initial_observation, read_initial_rays
+    from robot.sim.demo_objects import demo_mesh
+    from robot.transforms import transform_points
+
+    init, rays = read_initial_observation(scan_dir), read_initial_rays(scan_dir)
+    assert init is not None and rays is not None and len(init[0]) > 1000
+    p_O = transform_points(invert(init[2]), init[0])  # in O by the pose the capture placed it at
+    dist = np.abs(trimesh.proximity.signed_distance(demo_mesh("can"), p_O[::20]))
+    assert np.median(dist) < 2e-3, np.median(dist)
+    assert len({tuple(o) for o in rays[1].round(3)}) >= 2  # stage cameras and the scan camera
+    assert recon_run.report["stages"]["tracking"]["initial_alignment"]["applied"]
 
 
 def test_initial_observation_re_estimates_the_grasp_offset(
@@ -183,7 +200,7 @@ def test_initial_observation_re_estimates_the_grasp_offset(
         P.append(transform_points(invert(src.gt_X_WO(i)) @ src.X_WC, p_C))
         C.append(rgb)
     X_WO_est = X_WG @ X_GO_est
-    ds = ScanDataset(_linked_copy(scan_dir, tmp_path / "scan"))
+    ds = ScanDataset(_linked_copy(scan_dir, tmp_path / "scan", skip=(INITIAL_OBSERVATION,)))
     assert align_to_initial(ds, masks, TrackerConfig()) == (None, {})
     true = [invert(r.X_WG_array) @ src.gt_X_WO(i) for i, r in enumerate(src.records)]
     before = np.mean([pose_error(X_GO_est, t)[0] for t in true])

@@ -92,3 +92,18 @@ def test_cli_eval_and_import(scan_dir: Path, tmp_path: Path) -> None:
     r = runner.invoke(app, ["import", str(src), "--out", str(tmp_path / "imp")])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "imp" / "meta.json").is_file() and len(ScanDataset(tmp_path / "imp")) == 2
+
+
+def test_carve_rays_stops_short_of_the_surface_point() -> None:
+    """Rays carve the voxels between their camera and the last ``gap`` before the point, nothing behind."""
+    from recon.backends.tsdf import carve_rays
+
+    vox, shape, origin = 0.001, (50, 20, 20), np.zeros(3)
+    # two rays along +x at y = z = 10 mm: points at x = 30 mm, cameras far along -x
+    pts = np.array([[0.030, 0.010, 0.010], [0.030, 0.012, 0.010]])
+    cams = np.array([[-1.0, 0.010, 0.010], [-1.0, 0.012, 0.010]])
+    hit = carve_rays(pts, cams, origin, vox, shape, gap_m=0.003, chunk=1)
+    i, j, k = np.unravel_index(hit, shape)
+    assert set(j.tolist()) == {10, 12} and set(k.tolist()) == {10}
+    assert i.min() == 0 and i.max() == 27  # up to 3 mm before x = 30 mm, none behind
+    assert len(hit) == 2 * 28
