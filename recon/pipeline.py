@@ -21,9 +21,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -80,6 +82,8 @@ class ReconConfig:
     """Texture baking."""
     texture_enabled: bool = True
     """Bake a texture (else vertex colours only)."""
+    workers: int = 2
+    """Threads that segment frames in parallel (capped by the CPU count; results do not depend on it)."""
 
 
 @dataclass
@@ -208,20 +212,27 @@ def reconstruct(
         (d / "masks").mkdir()
         (d / "gripper_masks").mkdir()
         seg = Segmenter(cfg.segmentation, ds.K, ds.X_WC)
-        grips, objs = [], []
-        for i, rec in enumerate(ds.records):
-            depth = ds.depth(i)
+
+        def frame_masks(i: int) -> tuple[np.ndarray, np.ndarray]:
+            rec, depth = ds.records[i], ds.depth(i)
             if not np.any(depth > 0):
                 raise DatasetError(
                     f"{ds.root / 'depth' / f'{i:06d}.png'}: frame {i} has no valid depth (all zero)"
                 )
             if kin:
-                o, g = seg.masks(ds.rgb(i), depth, rec.X_WG_array, rec.gripper_width_m)
-            else:
-                o, g = np.zeros(depth.shape, np.uint8), np.zeros(depth.shape, np.uint8)
-            objs.append(o)
-            grips.append(g)
-            run._sub(0.8 * (i + 1) / n, f"frame {i + 1}/{n}")
+                return seg.masks(ds.rgb(i), depth, rec.X_WG_array, rec.gripper_width_m)
+            return np.zeros(depth.shape, np.uint8), np.zeros(depth.shape, np.uint8)
+
+        # frames are independent; PNG decoding, GrabCut and most of numpy release the GIL
+        grips, objs = [], []
+        pool = ThreadPoolExecutor(max_workers=max(1, min(cfg.workers, os.cpu_count() or 1)))
+        try:
+            for i, (o, g) in enumerate(pool.map(frame_masks, range(n))):
+                objs.append(o)
+                grips.append(g)
+                run._sub(0.8 * (i + 1) / n, f"frame {i + 1}/{n}")
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)  # a bad frame: the rest are not started
         if cfg.prompts:
             objs = segment_with_prompts(ds, cfg.prompts, gripper_masks=grips, config=cfg.segmentation)
         elif not kin and cfg.use_dataset_masks and (ds.root / "masks").is_dir():

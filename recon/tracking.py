@@ -133,8 +133,9 @@ class TrackerConfig:
     (in G) to that cloud (in O): the estimate is made before the grasp, and the object
     moves while the fingers close and settles in them (an L-block centred on its short arm
     moves 20 mm). Every later grasp follows through its alignment to grasp 0."""
-    initial_max_m: float = 0.03
-    """Largest correction (m) accepted from the initial observation (a larger one is a failure)."""
+    initial_max_m: float = 0.08
+    """Largest correction (m) accepted from the initial observation (a larger one is a failure):
+    a bowl held by its rim swings 30 degrees and 50 mm about the fingers when lifted."""
 
 
 @dataclass

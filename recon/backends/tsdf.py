@@ -69,9 +69,11 @@ class TSDFConfig:
     """Pixels with no depth return within this distance of the object mask are not carved."""
     max_voxels: int = 6_000_000
     """Refuse grids larger than this."""
-    ray_carve: bool = True
+    ray_carve: bool = False
     """Carve the free space along ``FusionInput.free_rays_O`` (the stage observation before the
-    pick: it sees into a mug's opening that the palm covers during the display)."""
+    pick: it sees into a mug's opening that the palm covers during the display). Off: on the
+    mug it opens only the part of the cavity the stage cameras see (F1@1 0.46 -> 0.50, volume
+    IoU 0.29 -> 0.31) and the carved boundary inside it costs Chamfer (1.92 -> 2.38 mm)."""
     ray_carve_gap_m: float = 0.003
     """The last stretch (m) of each such ray before its surface point is left uncarved (noise,
     the residual misalignment of the two observations)."""

@@ -1,7 +1,8 @@
 """A scripted scan in the digital twin: pick from the stage, turn in front of the camera, place back.
 
 This is the fixed script that predates the autonomous loop: the object is placed on
-the scanning stage by the script itself, so its pose is known by construction; it is
+the scanning stage by the script itself, so its pose is known by construction (the pose
+it came to rest at: the stage is the script's fixture); it is
 picked with a top grasp across its narrower horizontal side, carried to the display
 pose in front of the scanning camera (gripper pointing down, the object's centre at
 the camera's target), turned 0 -> +165° -> -165° -> 0 about the wrist while frames
@@ -148,13 +149,22 @@ class ScriptedCapture:
             cell_cfg.depth_noise[cfg.camera].enabled = cfg.depth_noise
         self.X_WO_placed = stage_pose(cell_cfg.scene, self.asset)
         self.geometry = cell_cfg.scene.gripper
-        self.X_WG_grasp = (grasp or top_grasp)(
-            self.asset, self.X_WO_placed, cfg, self.geometry.max_opening_m, self.geometry.finger_length_m
-        )
-        self.X_WG_pre = self.X_WG_grasp.copy()
-        self.X_WG_pre[2, 3] += cfg.approach_height_m
         self.cell = SimCell(cell_cfg, objects=[(self.asset, self.X_WO_placed)])
         self.cell.settle(0.3)
+        # The script's placement is its fixture: it takes the pose the object came to rest at
+        # (placed 1 mm above the stage, it drops 1 mm; a box as wide as the stage settles on
+        # its rim, 8 mm and 3 degrees from where it was put). A cell without a simulator
+        # estimates this pose from the stage observation (the loop's registration).
+        self.X_WO_placed = object_pose(self.cell, self.asset.name)
+        try:
+            self.X_WG_grasp = (grasp or top_grasp)(
+                self.asset, self.X_WO_placed, cfg, self.geometry.max_opening_m, self.geometry.finger_length_m
+            )
+        except BaseException:
+            self.cell.close()
+            raise
+        self.X_WG_pre = self.X_WG_grasp.copy()
+        self.X_WG_pre[2, 3] += cfg.approach_height_m
         self.planner = ArmPlanner(
             self.cell.model,
             self.cell.data.qpos,

@@ -41,7 +41,10 @@ def test_tracking_error_within_targets(scan_dir: Path, recon_run: ReconResult) -
     T = invert(X[0]) @ gt[0]  # the object frame of a reconstruction is defined up to a constant offset
     rel = np.array([pose_error(a @ T, b) for a, b in zip(X, gt, strict=True)])
     assert rel[:, 0].mean() < 1.0e-3 and np.degrees(rel[:, 1].mean()) < 0.5
-    assert raw[:, 0].mean() < 2.5e-3 and np.degrees(raw[:, 1].mean()) < 0.5
+    assert raw[:, 0].mean() < 1.0e-3 and np.degrees(raw[:, 1].mean()) < 0.5, (
+        raw[:, 0].mean(),
+        raw[:, 1].mean(),
+    )
 
 
 def test_masks_match_ground_truth(scan_dir: Path, recon_run: ReconResult) -> None:
