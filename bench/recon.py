@@ -17,14 +17,19 @@ capturing. Per object:
   was observed (the rest is closed-up unseen space, e.g. the bottom);
 - ``track_trans_mm`` / ``track_rot_deg`` (<= 1.0 / 0.5): mean pose error after removing the
   best constant offset of the object frame (a reconstruction's frame is defined up to one);
-  ``track_raw_trans_mm`` / ``track_raw_rot_deg``: against the true X_CO as they are;
+  ``track_raw_trans_mm`` / ``track_raw_rot_deg`` (the same targets; the acceptance figure):
+  against the true X_CO as they are;
 - ``mask_iou_object`` (>= 0.95), ``mask_iou_gripper`` (>= 0.97): mean over all frames;
 - ``texture_rgb_error``: mean |RGB| difference (0-255) of the baked texture to the reference
   albedo; ``reference_vs_images_rgb_error`` the same of the albedo to the rendered frames
   (shading and noise: the floor a texture baked from images can reach);
 - ``watertight``; ``recon_wall_s`` (target <= 60 s) and ``wall_<stage>_s``;
-- ``initial_points`` / ``initial_alignment``: the stage observation recorded before the pick
-  (``--no-initial``: none) and the correction it gave grasp 0's ``X_GO`` estimate;
+- ``initial_points`` / ``initial_alignment``: the stage observation the scripted capture
+  recorded before the pick (``--no-initial``: none) and the correction it gave grasp 0's
+  ``X_GO`` estimate; ``grasp_kind``: the scripted top grasp, or the rim grasp that held it;
+- ``render``: ``<renders>/<object>.png``, the textured reconstruction below its reference
+  (``--renders DIR``, default ``recon_renders/`` beside ``--json``), and a contact sheet of
+  all of them, ``contact_sheet_<json stem>.png``;
 - ``grasps``; with several, ``track_grasp_<k>_trans_mm`` / ``_rot_deg`` per grasp (same
   single offset for the whole scan) and the tracker's per-grasp frame alignment.
 """
@@ -374,6 +379,8 @@ def main(argv: list[str] | None = None) -> None:
         "fscore_1mm": 0.8,
         "track_trans_mm": 1.0,
         "track_rot_deg": 0.5,
+        "track_raw_trans_mm": 1.0,
+        "track_raw_rot_deg": 0.5,
         "mask_iou_object": 0.95,
         "mask_iou_gripper": 0.97,
         "recon_wall_s": 60.0,
