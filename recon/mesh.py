@@ -121,11 +121,44 @@ def _close(mesh: trimesh.Trimesh, keep_largest: bool) -> trimesh.Trimesh:
             mesh = max(parts, key=lambda p: len(p.faces))
     if not mesh.is_watertight:
         trimesh.repair.fill_holes(mesh)
+    if not mesh.is_watertight:
+        mesh = _fan_fill(mesh)
     _orient(mesh)
     if not mesh.is_watertight:
         mesh = _via_manifold(mesh)
         _orient(mesh)
     return mesh
+
+
+def _fan_fill(mesh: trimesh.Trimesh, max_edges: int = 64) -> trimesh.Trimesh:
+    """Close each boundary loop of at most ``max_edges`` edges with a fan around a new vertex at
+    its centroid (``fill_holes`` only closes triangles and quads; marching cubes on a thin wall
+    leaves the odd hexagon). Each open edge (a, b), as its face has it, gets the face (b, a, c)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    e = np.asarray(mesh.edges)
+    key = np.sort(e, axis=1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    open_e = e[cnt[inv.ravel()] == 1]
+    if len(open_e) == 0:
+        return mesh
+    nv = len(mesh.vertices)
+    g = coo_matrix((np.ones(len(open_e)), (open_e[:, 0], open_e[:, 1])), shape=(nv, nv))
+    _, lab = connected_components(g, directed=False)
+    loop = lab[open_e[:, 0]]
+    ids, loop_idx, sizes = np.unique(loop, return_inverse=True, return_counts=True)
+    small = sizes[loop_idx] <= max_edges
+    if not small.any():
+        return mesh
+    V = np.asarray(mesh.vertices)
+    sums = [np.bincount(loop_idx, weights=V[open_e[:, 0], k], minlength=len(ids)) for k in range(3)]
+    centres = np.stack(sums, 1) / sizes[:, None].astype(np.float64)
+    new_v = nv + loop_idx[small]  # one new vertex per loop (unused ones are dropped below)
+    faces = np.concatenate([np.asarray(mesh.faces), np.stack([open_e[small, 1], open_e[small, 0], new_v], 1)])
+    out = trimesh.Trimesh(np.concatenate([V, centres]), faces, process=False)
+    out.remove_unreferenced_vertices()
+    return out
 
 
 def _orient(mesh: trimesh.Trimesh) -> None:

@@ -133,6 +133,14 @@ class TrackerConfig:
     (in G) to that cloud (in O): the estimate is made before the grasp, and the object
     moves while the fingers close and settles in them (an L-block centred on its short arm
     moves 20 mm). Every later grasp follows through its alignment to grasp 0."""
+    initial_after_tracking: bool = True
+    """Register the tracked model (grasp 0's frames placed by their tracked poses) to the initial
+    observation after tracking and move every pose by that one correction, instead of the
+    frames placed by the prior before tracking: an object that creeps in the fingers during
+    the display smears the prior-placed model (a bottle moving 1.8 mm: a 30 degree wrong turn
+    about its axis at inlier fraction 0.35)."""
+    initial_shifts_m: tuple[float, ...] = (-0.02, -0.01, 0.01, 0.02)
+    """Further ICP starts for the initial alignment: shifts (m) along the closing axis."""
     initial_max_m: float = 0.08
     """Largest correction (m) accepted from the initial observation (a larger one is a failure):
     a bowl held by its rim swings 30 degrees and 50 mm about the fingers when lifted."""
@@ -274,15 +282,19 @@ def _masked_points(dataset: Any, masks: Sequence[NDArray[np.uint8]], i: int) -> 
 
 
 def register_partial(
-    src: Any, tgt: Any, config: TrackerConfig, fine: tuple[Any, Any] | None = None
+    src: Any,
+    tgt: Any,
+    config: TrackerConfig,
+    fine: tuple[Any, Any] | None = None,
+    starts: Sequence[F64] = (),
 ) -> tuple[F64, str, float]:
     """Register partial model ``src`` to ``tgt`` (Open3D clouds with normals and colours).
 
     Returns ``T`` (``p_tgt = T p_src``), the method that won (``icp``, ``global``, ``colored``
     suffix where the geometry leaves a direction free) and the inlier fraction at 1.5 voxels
     (colour-consistent inliers where both clouds carry colour).
-    Candidates: coarse-to-fine point-to-plane ICP from the identity (the kinematic prior);
-    FPFH + RANSAC followed by the same ICP. The global one wins only by a clear margin,
+    Candidates: coarse-to-fine point-to-plane ICP from the identity (the kinematic prior) and
+    from each of ``starts``; FPFH + RANSAC followed by the same ICP. The global one wins only by a clear margin,
     so a symmetric object keeps the turn nearest the prior. The winner is refined on
     ``fine`` (the same clouds at a finer voxel) when given.
     """
@@ -320,6 +332,11 @@ def register_partial(
 
     T_icp = refine(np.eye(4))
     best, how, fit = T_icp, "icp", score(T_icp)
+    for T0 in starts:  # further starts of the same ICP (e.g. shifted along the closing axis)
+        T_s = refine(np.asarray(T0))
+        fit_s = score(T_s)
+        if fit_s > fit + config.align_global_margin:
+            best, how, fit = T_s, "icp_shifted", fit_s
     if fit < config.align_global_below:
         try:
             o3d.utility.random.seed(0)
@@ -438,11 +455,16 @@ def initial_observation(dataset: Any) -> tuple[F64, NDArray[np.uint8]] | None:
 
 
 def _partial_model(
-    dataset: Any, masks: Sequence[NDArray[np.uint8]], idx: list[int], X_GO: F64, n: int
+    dataset: Any,
+    masks: Sequence[NDArray[np.uint8]],
+    idx: list[int],
+    X_GO: F64,
+    n: int,
+    per_frame: Sequence[F64] | None = None,
 ) -> tuple[F64, NDArray[np.uint8], int] | None:
     """One grasp's object points in O, their colours and the number of frames read, from ``n`` of its
-    frames ``idx`` spread over the grasp, placed by the kinematic prior with offset ``X_GO``; None
-    when no frame has masked points."""
+    frames ``idx`` spread over the grasp, placed by the kinematic prior with offset ``X_GO``
+    (``X_GO @ per_frame[i]`` where per-frame offsets are given); None when no frame has masked points."""
     X_CW = invert(dataset.X_WC)
     pick = np.unique(np.linspace(0, len(idx) - 1, min(len(idx), n)).round().astype(int))
     pts, cols = [], []
@@ -450,7 +472,8 @@ def _partial_model(
         i = idx[int(j)]
         p_C, rgb = _masked_points(dataset, masks, i)
         if len(p_C):
-            pts.append(transform_points(invert(X_CW @ dataset.records[i].X_WG_array @ X_GO), p_C))
+            X = X_GO if per_frame is None else X_GO @ per_frame[i]
+            pts.append(transform_points(invert(X_CW @ dataset.records[i].X_WG_array @ X), p_C))
             cols.append(rgb)
     if not pts:
         return None
@@ -471,14 +494,18 @@ def _grasp_frames(dataset: Any, offs: dict[int, F64]) -> tuple[list[int], dict[i
 
 
 def align_to_initial(
-    dataset: Any, masks: Sequence[NDArray[np.uint8]], config: TrackerConfig
+    dataset: Any,
+    masks: Sequence[NDArray[np.uint8]],
+    config: TrackerConfig,
+    poses: Sequence[F64] | None = None,
 ) -> tuple[F64 | None, dict[str, Any]]:
     """Correction ``C`` of the first grasp's offset (``X_GO = X_GO_estimate @ C``) from the initial observation.
 
     The grasp's partial model (``align_frames`` frames spread over it, placed in O by the
-    estimate) is registered to the initial observation (in O) by :func:`register_partial`.
-    Returns (None, info) where the dataset has no initial observation or the result fails
-    the checks (inlier fraction, size of the correction).
+    estimate, or by the tracked ``poses`` X_CO per frame where given: then ``C`` moves every
+    tracked pose, ``X_CO @ C``) is registered to the initial observation (in O) by
+    :func:`register_partial`. Returns (None, info) where the dataset has no initial
+    observation or the result fails the checks (inlier fraction, size of the correction).
     """
     init = initial_observation(dataset)
     if init is None:
@@ -488,17 +515,38 @@ def align_to_initial(
     if not order or len(init[0]) < 100:
         return None, {"method": "none", "reason": "no grasp frames or too few initial points"}
     g = order[0]
-    part = _partial_model(dataset, masks, frames[g], offs[g], config.align_frames)
+    if poses is None:
+        part = _partial_model(dataset, masks, frames[g], offs[g], config.align_frames)
+    else:
+        X_CW = invert(dataset.X_WC)
+        # the tracked X_CO as if from a per-frame offset: X_GO_i = X_WG_i^-1 X_WC X_CO_i
+        part = _partial_model(
+            dataset,
+            masks,
+            frames[g],
+            np.eye(4),
+            config.align_frames,
+            [invert(X_CW @ dataset.records[i].X_WG_array) @ poses[i] for i in range(len(dataset))],
+        )
     if part is None:
         return None, {"method": "none", "reason": "no masked points"}
     P, Cc, n_read = part
     v, fv = config.align_voxel_m, config.align_fine_voxel_m
     Q, Qc = init
+    # closing the fingers pushes an off-centre object along the closing axis (G's y): ICP also
+    # starts from shifts along it (an L-block held by its short arm moves 20 mm)
+    y_O = offs[g][:3, :3].T @ np.array([0.0, 1.0, 0.0])
+    starts = []
+    for d in config.initial_shifts_m:
+        T0 = np.eye(4)
+        T0[:3, 3] = d * y_O
+        starts.append(T0)
     T, how, fit = register_partial(
         _cloud(P, Cc, v, 3 * v),
         _cloud(Q, Qc, v, 3 * v),
         config,
         (_cloud(P, Cc, fv, 3 * fv), _cloud(Q, Qc, fv, 3 * fv)),
+        starts,
     )
     dt, da = pose_error(T, np.eye(4))
     info: dict[str, Any] = {
@@ -611,7 +659,7 @@ class Tracker:
             report(0.0, "aligning the grasps' object frames")
             corr, align_info = align_grasps(dataset, masks, c)
         init_info: dict[str, Any] = {}
-        if kin and c.initial_observation:
+        if kin and c.initial_observation and not c.initial_after_tracking:
             report(0.0, "registering grasp 0 to the initial observation")
             C0, init_info = align_to_initial(dataset, masks, c)
             if C0 is not None:
@@ -741,4 +789,9 @@ class Tracker:
         del radius
         if kin and c.smooth_keyframes > 1:
             out = _smooth_corrections(dataset, offs, out, priors, method, slips, c.smooth_keyframes)
+        if kin and c.initial_observation and c.initial_after_tracking:
+            report(1.0, "registering the tracked model to the initial observation")
+            C0, init_info = align_to_initial(dataset, masks, c, poses=out)
+            if C0 is not None:
+                out = [X @ C0 for X in out]  # O becomes the initial observation's frame
         return TrackResult(out, method, slips, fitness, align_info, init_info)

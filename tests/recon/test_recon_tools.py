@@ -107,3 +107,17 @@ def test_carve_rays_stops_short_of_the_surface_point() -> None:
     assert set(j.tolist()) == {10, 12} and set(k.tolist()) == {10}
     assert i.min() == 0 and i.max() == 27  # up to 3 mm before x = 30 mm, none behind
     assert len(hit) == 2 * 28
+
+
+def test_mesh_closes_a_hole_larger_than_a_quad() -> None:
+    """A sphere with the fan of one vertex removed (a pentagon hole: too big for fill_holes) comes out closed."""
+    import trimesh
+
+    from recon.mesh import build_mesh
+
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+    keep = ~np.any(s.faces == 0, axis=1)
+    assert (~keep).sum() == 5
+    res = build_mesh(np.asarray(s.vertices), np.asarray(s.faces)[keep], np.ones(len(s.vertices), bool))
+    assert res.checks["watertight"] and res.checks["manifold"]
+    assert abs(res.mesh.volume - s.volume) / s.volume < 0.01
