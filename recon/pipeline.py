@@ -21,9 +21,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,14 +36,21 @@ from PIL import Image
 
 from recon.backends import BACKENDS, FusionInput
 from recon.backends.tsdf import TSDFConfig
-from recon.dataset import INITIAL_OBSERVATION, ScanDataset, read_matrix, write_matrix
+from recon.dataset import (
+    INITIAL_OBSERVATION,
+    ScanDataset,
+    read_initial_observation,
+    read_initial_rays,
+    read_matrix,
+    write_matrix,
+)
 from recon.mesh import MeshConfig, build_mesh, load_mesh
 from recon.prompts import Prompt, segment_with_prompts
 from recon.segmentation import Segmenter, SegmenterConfig, gripper_volume_O
 from recon.texture import TextureConfig, bake, write_visual
 from recon.tracking import Tracker, TrackerConfig, has_kinematics
 from robot.errors import DatasetError
-from robot.transforms import invert
+from robot.transforms import invert, transform_points
 
 Progress = Callable[[float, str], None]
 STAGES = ("segmentation", "tracking", "fusion", "mesh", "texture")
@@ -73,6 +82,8 @@ class ReconConfig:
     """Texture baking."""
     texture_enabled: bool = True
     """Bake a texture (else vertex colours only)."""
+    workers: int = 2
+    """Threads that segment frames in parallel (capped by the CPU count; results do not depend on it)."""
 
 
 @dataclass
@@ -201,20 +212,27 @@ def reconstruct(
         (d / "masks").mkdir()
         (d / "gripper_masks").mkdir()
         seg = Segmenter(cfg.segmentation, ds.K, ds.X_WC)
-        grips, objs = [], []
-        for i, rec in enumerate(ds.records):
-            depth = ds.depth(i)
+
+        def frame_masks(i: int) -> tuple[np.ndarray, np.ndarray]:
+            rec, depth = ds.records[i], ds.depth(i)
             if not np.any(depth > 0):
                 raise DatasetError(
                     f"{ds.root / 'depth' / f'{i:06d}.png'}: frame {i} has no valid depth (all zero)"
                 )
             if kin:
-                o, g = seg.masks(ds.rgb(i), depth, rec.X_WG_array, rec.gripper_width_m)
-            else:
-                o, g = np.zeros(depth.shape, np.uint8), np.zeros(depth.shape, np.uint8)
-            objs.append(o)
-            grips.append(g)
-            run._sub(0.8 * (i + 1) / n, f"frame {i + 1}/{n}")
+                return seg.masks(ds.rgb(i), depth, rec.X_WG_array, rec.gripper_width_m)
+            return np.zeros(depth.shape, np.uint8), np.zeros(depth.shape, np.uint8)
+
+        # frames are independent; PNG decoding, GrabCut and most of numpy release the GIL
+        grips, objs = [], []
+        pool = ThreadPoolExecutor(max_workers=max(1, min(cfg.workers, os.cpu_count() or 1)))
+        try:
+            for i, (o, g) in enumerate(pool.map(frame_masks, range(n))):
+                objs.append(o)
+                grips.append(g)
+                run._sub(0.8 * (i + 1) / n, f"frame {i + 1}/{n}")
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)  # a bad frame: the rest are not started
         if cfg.prompts:
             objs = segment_with_prompts(ds, cfg.prompts, gripper_masks=grips, config=cfg.segmentation)
         elif not kin and cfg.use_dataset_masks and (ds.root / "masks").is_dir():
@@ -269,15 +287,38 @@ def reconstruct(
     def fusion_stage(d: Path) -> dict[str, Any]:
         section = asdict(cfg.tsdf) if cfg.backend == "tsdf" else {}
         backend = BACKENDS.create(cfg.backend, **section)
+        # the tsdf backend fuses at most max_frames evenly spaced frames: decode only those
+        # (the PNG decode of every frame was ~a third of the stage)
+        use = (
+            sorted(set(np.linspace(0, n - 1, min(n, cfg.tsdf.max_frames)).round().astype(int).tolist()))
+            if cfg.backend == "tsdf"
+            else list(range(n))
+        )
         vols = []
         if kin:
             X_CW = invert(ds.X_WC)
             vols = [
-                gripper_volume_O(invert(X) @ X_CW @ r.X_WG_array, r.gripper_width_m)
-                for X, r in zip(X_CO, ds.records, strict=True)
+                gripper_volume_O(
+                    invert(X_CO[i]) @ X_CW @ ds.records[i].X_WG_array, ds.records[i].gripper_width_m
+                )
+                for i in use
             ]
+        rays = None
+        if kin and (run.info.get("tracking", {}).get("initial_alignment") or {}).get("applied"):
+            # the tracked O is the initial observation's (tracking re-estimated grasp 0 from it)
+            got, init = read_initial_rays(ds.root), read_initial_observation(ds.root)
+            if got is not None and init is not None:
+                X_OW = invert(init[2])
+                rays = (transform_points(X_OW, got[0]), transform_points(X_OW, got[1]))
         inputs = FusionInput(
-            ds.K, [ds.rgb(i) for i in range(n)], [ds.depth(i) for i in range(n)], objs, grips, X_CO, vols
+            ds.K,
+            [ds.rgb(i) for i in use],
+            [ds.depth(i) for i in use],
+            [objs[i] for i in use],
+            [grips[i] for i in use],
+            [X_CO[i] for i in use],
+            vols,
+            rays,
         )
         res = backend.reconstruct(inputs, progress=run._sub)
         trimesh.Trimesh(res.vertices, res.faces, vertex_colors=res.vertex_colors, process=False).export(

@@ -92,3 +92,32 @@ def test_cli_eval_and_import(scan_dir: Path, tmp_path: Path) -> None:
     r = runner.invoke(app, ["import", str(src), "--out", str(tmp_path / "imp")])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "imp" / "meta.json").is_file() and len(ScanDataset(tmp_path / "imp")) == 2
+
+
+def test_carve_rays_stops_short_of_the_surface_point() -> None:
+    """Rays carve the voxels between their camera and the last ``gap`` before the point, nothing behind."""
+    from recon.backends.tsdf import carve_rays
+
+    vox, shape, origin = 0.001, (50, 20, 20), np.zeros(3)
+    # two rays along +x at y = z = 10 mm: points at x = 30 mm, cameras far along -x
+    pts = np.array([[0.030, 0.010, 0.010], [0.030, 0.012, 0.010]])
+    cams = np.array([[-1.0, 0.010, 0.010], [-1.0, 0.012, 0.010]])
+    hit = carve_rays(pts, cams, origin, vox, shape, gap_m=0.003, chunk=1)
+    i, j, k = np.unravel_index(hit, shape)
+    assert set(j.tolist()) == {10, 12} and set(k.tolist()) == {10}
+    assert i.min() == 0 and i.max() == 27  # up to 3 mm before x = 30 mm, none behind
+    assert len(hit) == 2 * 28
+
+
+def test_mesh_closes_a_hole_larger_than_a_quad() -> None:
+    """A sphere with the fan of one vertex removed (a pentagon hole: too big for fill_holes) comes out closed."""
+    import trimesh
+
+    from recon.mesh import build_mesh
+
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+    keep = ~np.any(s.faces == 0, axis=1)
+    assert (~keep).sum() == 5
+    res = build_mesh(np.asarray(s.vertices), np.asarray(s.faces)[keep], np.ones(len(s.vertices), bool))
+    assert res.checks["watertight"] and res.checks["manifold"]
+    assert abs(res.mesh.volume - s.volume) / s.volume < 0.01
