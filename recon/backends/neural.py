@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from recon.backends import BackendResult, FusionInput, Progress
+from recon.backends.neural_visibility import hidden_by_gripper, observed_vertices
 from recon.backends.tsdf import _largest_cluster
 from robot.errors import InvalidInputError
 from robot.transforms import invert, transform_points
@@ -73,6 +74,10 @@ class NeuralConfig:
     """Weight of the density's total variation."""
     tv_colour_ratio: float = 0.1
     """Colour TV weight relative to the density's."""
+    distortion_weight: float = 0.002
+    """Weight of the distortion loss (Mip-NeRF 360) on every ray: it concentrates each ray's
+    weight at one point, so the field forms a surface instead of a diffuse fog (without depth
+    supervision the fog stays below any fixed mesh level). 0: off."""
     tv_points: int = 65536
     """Random grid points the TV term is evaluated at per iteration (0: the whole grid)."""
     init_density: float = 0.01
@@ -97,8 +102,10 @@ class NeuralConfig:
     """Recompute the occupancy grid every this many iterations."""
     prune_after: int = 200
     """First iteration that uses the occupancy grid."""
-    mesh_level: float = 1.0
-    """Density per voxel of the extracted iso-surface (1.0: a voxel-long sample is 63% opaque)."""
+    mesh_level: float = 0.5
+    """Density per voxel of the extracted iso-surface (0.5: a voxel-long sample is 39% opaque).
+    The trained density rises over ~2 voxels at the surface; on the synthetic sphere the 1.0
+    level sat 0.76 mm (0.46 voxel) inside the truth, 0.5 at 0.10 mm."""
     carve_gripper_volume: bool = True
     """Keep the gripper's own volume (known from kinematics) empty while training and when
     extracting the surface."""
@@ -114,8 +121,9 @@ class NeuralConfig:
     """A voxel counts as seen when some training ray reaches it with this transmittance."""
     visibility_rays: int = 400_000
     """Training rays (evenly drawn) rendered after training to find the seen voxels."""
-    max_train_s: float = 600.0
-    """Stop training after this many seconds (the iterations done so far are kept)."""
+    max_train_s: float = 0.0
+    """Stop training after this many wall-clock seconds (the iterations done so far are kept);
+    0: no cap, ``iterations`` alone sets the budget, so results do not depend on the load."""
     device: str = "auto"
     """``auto`` (CUDA when available, else CPU), ``cpu`` or ``cuda``."""
     threads: int = 1
@@ -259,7 +267,7 @@ class NeuralBackend:
         B = c.rays_per_batch
         n_obj = int(B * c.object_ray_fraction) if len(bg_pool) else B
         occ = None
-        t_train = time.perf_counter()
+        t_train, cpu_train = time.perf_counter(), time.process_time()
         losses: list[float] = []
         samples = 0
         it = 0
@@ -281,7 +289,7 @@ class NeuralBackend:
                 )
             f, pix = pick // (H * W), pick % (H * W)
             rays = pixel_rays(K, X_OC, f, pix % W, pix // W)
-            r = render(field, rays, c.step_ratio * field.spacing, occ)
+            r = render(field, rays, c.step_ratio * field.spacing, occ, generator=gen)
             samples += r.samples
             a = alpha[pick].float()[:, None]
             bg = torch.rand(3, device=dev, generator=gen)
@@ -294,6 +302,8 @@ class NeuralBackend:
                 if m.any():
                     d_pred = r.depth + (1 - r.opacity) * r.t_far
                     loss = loss + c.depth_weight * ((d_pred - d)[m].abs() / vox).mean()
+            if c.distortion_weight > 0 and r.distortion is not None:
+                loss = loss + c.distortion_weight * r.distortion.mean()
             if c.tv_density > 0:
                 loss = loss + c.tv_density * field.tv(c.tv_colour_ratio, c.tv_points, gen)
             opt.zero_grad(set_to_none=True)
@@ -305,11 +315,11 @@ class NeuralBackend:
             losses.append(float(loss.detach()))
             if it % 50 == 0:
                 report(0.9 * it / c.iterations, f"iteration {it}/{c.iterations}, loss {losses[-1]:.4f}")
-            if time.perf_counter() - t_train > c.max_train_s:
+            if c.max_train_s > 0 and time.perf_counter() - t_train > c.max_train_s:
                 break
         if field.shape != fine:
             field.upsample(fine)
-        train_s = time.perf_counter() - t_train
+        train_s, train_cpu_s = time.perf_counter() - t_train, time.process_time() - cpu_train
         self.field = field
         report(0.92, "extracting the surface")
         verts, faces, observed, colours, mc = self._surface(field, inputs, idx, pools, (K, X_OC, H, W, depth))
@@ -320,6 +330,7 @@ class NeuralBackend:
             "frames_used": len(idx),
             "iterations": it + 1,
             "train_s": train_s,
+            "train_cpu_s": train_cpu_s,
             "samples_per_ray": samples / max(B * (it + 1), 1),
             "final_loss": float(np.mean(losses[-50:])) if losses else None,
             "device": device,
@@ -357,7 +368,7 @@ class NeuralBackend:
             dens.reshape(-1)[grip] = 0.0
         shadowed = 0
         if c.close_gripper_shadow and len(pools["grip"]):
-            hidden = self._hidden_by_gripper(field, pools, cams)
+            hidden = hidden_by_gripper(field, pools, cams, c)
             if c.carve_gripper_volume and inputs.gripper_volumes_O:
                 hidden &= ~grip.reshape(shape)
             shadowed = int((hidden & (dens <= c.mesh_level)).sum())
@@ -379,7 +390,7 @@ class NeuralBackend:
             p = torch.as_tensor(verts, dtype=torch.float32, device=field.lo.device)
             _, col = field.query(p)
             colours = (col.clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
-        observed = self._observed(verts, inputs, idx)
+        observed = observed_vertices(verts, inputs, idx)
         return (
             verts,
             np.asarray(faces, np.int64),
@@ -392,61 +403,3 @@ class NeuralBackend:
                 "gripper_shadow_voxels_closed": shadowed,
             },
         )
-
-    def _hidden_by_gripper(
-        self, field: Any, pools: dict[str, Any], cams: tuple[Any, ...]
-    ) -> NDArray[np.bool_]:
-        """Grid points behind the gripper in some frame that no training ray sees."""
-        import torch
-
-        from recon.backends.neural_render import pixel_rays, sample_voxels
-
-        c = self.config
-        K, X_OC, H, W, depth = cams
-        dev = depth.device
-        N = int(np.prod(field.shape))
-        step = c.step_ratio * field.spacing
-        seen = torch.zeros(N, device=dev)
-        used = np.concatenate([pools["obj"], pools["bg"]])
-        used = used[np.linspace(0, len(used) - 1, min(len(used), c.visibility_rays)).astype(np.int64)]
-        shadow = torch.zeros(N, dtype=torch.bool, device=dev)
-        grip = pools["grip"][:: max(len(pools["grip"]) // c.visibility_rays, 1)]
-        for kind, pool in (("seen", used), ("shadow", grip)):
-            for s in range(0, len(pool), 16384):
-                pick = torch.as_tensor(pool[s : s + 16384], device=dev)
-                f, pix = pick // (H * W), pick % (H * W)
-                rays = pixel_rays(K, X_OC, f, pix % W, pix // W)
-                if kind == "seen":
-                    flat, T, _ = sample_voxels(field, rays, step)
-                    seen.scatter_reduce_(0, flat, T, reduce="amax")
-                else:
-                    d = depth[pick]
-                    ok = d > 0
-                    flat, _, later = sample_voxels(
-                        field,
-                        pixel_rays(K, X_OC, f[ok], (pix % W)[ok], (pix // W)[ok]),
-                        step,
-                        d[ok],
-                        c.mesh_level,
-                    )
-                    shadow[flat[later]] = True
-        return (shadow & (seen < c.seen_transmittance)).reshape(field.shape).cpu().numpy()
-
-    @staticmethod
-    def _observed(verts: F64, inputs: FusionInput, idx: list[int], tol_m: float = 0.004) -> NDArray[np.bool_]:
-        """True for vertices some frame saw: in its object mask, off the gripper, depth agreeing."""
-        seen = np.zeros(len(verts), bool)
-        H, W = inputs.depth_m[0].shape
-        K = inputs.K
-        for i in idx[:: max(len(idx) // 16, 1)]:
-            p = transform_points(inputs.X_CO[i], verts)
-            z = np.where(p[:, 2] > 1e-3, p[:, 2], 1.0)
-            u = np.rint(p[:, 0] / z * K[0, 0] + K[0, 2]).astype(int)
-            v = np.rint(p[:, 1] / z * K[1, 1] + K[1, 2]).astype(int)
-            ok = (p[:, 2] > 1e-3) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-            uo, vo = u[ok], v[ok]
-            d = inputs.depth_m[i][vo, uo]
-            hit = (inputs.object_masks[i][vo, uo] > 0) & (inputs.gripper_masks[i][vo, uo] == 0)
-            hit &= (d > 0) & (np.abs(d - p[ok, 2]) < tol_m)
-            seen[np.flatnonzero(ok)[hit]] = True
-        return seen
