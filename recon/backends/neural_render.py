@@ -51,6 +51,9 @@ class Rendered:
     """(B,) where the ray leaves the box."""
     samples: int
     """Samples the field was evaluated at."""
+    distortion: torch.Tensor | None = None
+    """(B,) Mip-NeRF 360's distortion of the ray's weights (in voxels; small when the weight
+    sits at one point, large for a diffuse fog)."""
 
 
 def pixel_rays(
@@ -90,8 +93,10 @@ def render(
     jitter: bool = True,
     min_transmittance: float = 1e-3,
     min_weight: float = 1e-4,
+    generator: torch.Generator | None = None,
 ) -> Rendered:
-    """Volume-render ``rays`` through ``field`` (see the module docstring)."""
+    """Volume-render ``rays`` through ``field`` (see the module docstring); the jitter draws
+    from ``generator`` (a seeded one makes training repeatable)."""
     t_near, t_far = ray_box(rays, field.lo, field.hi)
     norm = rays.direction.norm(dim=-1)
     dt = step_m / norm  # step in t (camera z) that is step_m long along the ray
@@ -103,7 +108,7 @@ def render(
         z = torch.zeros(B, device=dev)
         return Rendered(torch.zeros(B, 3, device=dev), z, z, t_far, 0)
     k = torch.arange(n_max, device=dev, dtype=torch.float32)
-    off = torch.rand((), device=dev) if jitter else torch.tensor(0.5, device=dev)
+    off = torch.rand((), device=dev, generator=generator) if jitter else torch.tensor(0.5, device=dev)
     t = t_near[:, None] + (k[None] + off) * dt[:, None]  # (B, S)
     valid = t < t_far[:, None]
     p = rays.origin[:, None] + t[..., None] * rays.direction[:, None]
@@ -137,7 +142,23 @@ def render(
     cum = torch.cumsum(tau, dim=1)
     T = torch.exp(-(cum - tau))
     w = T * (1.0 - torch.exp(-tau))
-    return Rendered((w[..., None] * col).sum(1), w.sum(1), (w * t).sum(1), t_far.clamp(min=0), n_eval)
+    return Rendered(
+        (w[..., None] * col).sum(1),
+        w.sum(1),
+        (w * t).sum(1),
+        t_far.clamp(min=0),
+        n_eval,
+        distortion(w, t / dt[:, None] * scale, scale),
+    )
+
+
+def distortion(w: torch.Tensor, s: torch.Tensor, delta: float) -> torch.Tensor:
+    """Mip-NeRF 360's distortion ``sum_ij w_i w_j |s_i - s_j| + sum_i w_i^2 delta / 3`` per ray,
+    for weights ``w`` (B, S) at increasing positions ``s`` (B, S) with interval ``delta``,
+    in O(S) with prefix sums."""
+    cw = torch.cumsum(w, dim=1) - w  # weight before each sample
+    cws = torch.cumsum(w * s, dim=1) - w * s
+    return 2.0 * (w * (s * cw - cws)).sum(1) + (w * w).sum(1) * delta / 3.0
 
 
 def render_image(
