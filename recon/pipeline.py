@@ -33,6 +33,7 @@ import trimesh
 from PIL import Image
 
 from recon.backends import BACKENDS, FusionInput
+from recon.backends.neural import NeuralConfig
 from recon.backends.tsdf import TSDFConfig
 from recon.dataset import INITIAL_OBSERVATION, ScanDataset, read_matrix, write_matrix
 from recon.mesh import MeshConfig, build_mesh, load_mesh
@@ -67,6 +68,8 @@ class ReconConfig:
     """Kinematic prior + ICP tracking."""
     tsdf: TSDFConfig = field(default_factory=TSDFConfig)
     """The ``tsdf`` backend."""
+    neural: NeuralConfig = field(default_factory=NeuralConfig)
+    """The ``neural`` backend."""
     mesh: MeshConfig = field(default_factory=MeshConfig)
     """Mesh clean-up, closing and decimation."""
     texture: TextureConfig = field(default_factory=TextureConfig)
@@ -266,9 +269,10 @@ def reconstruct(
     run.stage("tracking", [asdict(cfg.tracking), init_sig], ("segmentation",), track_stage)
     X_CO = [read_matrix(out / "tracking" / "ob_in_cam" / f"{i:06d}.txt", (4, 4)) for i in range(n)]
 
+    sections = {"tsdf": asdict(cfg.tsdf), "neural": asdict(cfg.neural)}  # each backend's own settings
+
     def fusion_stage(d: Path) -> dict[str, Any]:
-        section = asdict(cfg.tsdf) if cfg.backend == "tsdf" else {}
-        backend = BACKENDS.create(cfg.backend, **section)
+        backend = BACKENDS.create(cfg.backend, **sections.get(cfg.backend, {}))
         vols = []
         if kin:
             X_CW = invert(ds.X_WC)
@@ -286,7 +290,7 @@ def reconstruct(
         np.save(d / "observed.npy", res.vertex_observed)
         return res.info
 
-    run.stage("fusion", [cfg.backend, asdict(cfg.tsdf)], ("tracking",), fusion_stage)
+    run.stage("fusion", [cfg.backend, sections.get(cfg.backend, {})], ("tracking",), fusion_stage)
 
     def mesh_stage(d: Path) -> dict[str, Any]:
         raw = load_mesh(out / "fusion" / "raw.ply")
