@@ -39,15 +39,15 @@ import trimesh
 from PIL import Image, ImageDraw
 from scipy.spatial import cKDTree
 
-from bench.objects import object_sources
-from bench.recon import _reference
+from bench.objects import DEFAULT_DENSITY_KG_M3, object_sources
+from bench.recon import _mass, _reference, write_initial_observation
 from bench.report import write_results
 from recon.backends import FusionInput
 from recon.backends.neural import NeuralBackend, NeuralConfig
 from recon.dataset import ScanDataset, read_matrix
 from recon.mesh import MeshConfig, build_mesh, load_mesh
 from recon.metrics import MetricsConfig, evaluate
-from recon.pipeline import _read_masks, reconstruct
+from recon.pipeline import ReconConfig, _read_masks, reconstruct
 from recon.segmentation import gripper_volume_O
 from robot.transforms import invert
 
@@ -101,8 +101,14 @@ def score(
     samples: int,
 ) -> dict[str, Any]:
     """Mesh stage + metrics of a raw backend surface in O."""
+    t0 = time.perf_counter()
     res = build_mesh(verts, faces, observed, MeshConfig())
+    t1 = time.perf_counter()
     sc = evaluate(res.mesh, reference, MetricsConfig(n_samples=samples))
+    print(
+        f"  score: {len(faces)} raw faces, mesh {t1 - t0:.1f} s, metrics {time.perf_counter() - t1:.1f} s",
+        flush=True,
+    )
     X_ref_raw = np.asarray(sc["X_ref_recon"]) @ invert(res.X_OOc)
     row = {
         "chamfer_mm": sc["chamfer_mm"],
@@ -153,13 +159,19 @@ def run_object(
 
     scan = work / f"scan_{label}"
     if not (scan / "meta.json").is_file():
-        run_scripted_capture(
-            ScriptedCaptureConfig(object_source=source, depth_noise=True), scan, overwrite=True
+        mass = _mass(label, source)
+        cap_cfg = ScriptedCaptureConfig(
+            object_source=source,
+            depth_noise=True,
+            mass_kg=mass,
+            density_kg_m3=DEFAULT_DENSITY_KG_M3 if mass is None and Path(source).exists() else None,
         )
+        run_scripted_capture(cap_cfg, scan, overwrite=True)
+        write_initial_observation(cap_cfg, scan)
     ds = ScanDataset(scan)
     run = work / f"recon_{label}"
     t0 = time.perf_counter()
-    rep = reconstruct(ds, run).report
+    rep = reconstruct(ds, run, ReconConfig(texture_enabled=False)).report  # no texture: scored on geometry
     ref = _reference(source)
     raw = load_mesh(run / "fusion/raw.ply")
     rows = [
@@ -182,14 +194,18 @@ def run_object(
     for name, switches in VARIANTS.items():
         vc = NeuralConfig(**{**asdict(cfg), **switches})
         b = NeuralBackend(vc)
-        res = b.reconstruct(inputs)
+        t0 = time.perf_counter()
+        res = b.reconstruct(
+            inputs, progress=lambda f, s: print(f"    {s}", flush=True) if "00/" in s else None
+        )
+        print(f"  {name}: reconstruct {time.perf_counter() - t0:.1f} s {res.info}", flush=True)
         trained[name] = b
         row = {
             "object": label,
             "variant": name,
             **score(res.vertices, res.faces, res.vertex_observed, ref, samples),
         }
-        row.update({"train_s": res.info["train_s"], "iterations": res.info["iterations"]})
+        row.update({k: res.info[k] for k in ("train_s", "train_cpu_s", "iterations")})
         row["samples_per_ray"] = res.info["samples_per_ray"]
         rows.append(row)
         print(row, flush=True)
@@ -210,8 +226,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--iterations", type=int, default=NeuralConfig.iterations)
     ap.add_argument("--rays", type=int, default=NeuralConfig.rays_per_batch)
     ap.add_argument("--max-train-s", type=float, default=NeuralConfig.max_train_s)
+    ap.add_argument("--stack-every", type=float, default=0.0, help="dump stacks every S seconds (0: off)")
     ap.add_argument("--work", type=Path, default=None, help="keep scans and runs here (default: a temp dir)")
     args = ap.parse_args(argv)
+    if args.stack_every > 0:  # where a stage hangs: every thread's stack to stderr
+        import faulthandler
+
+        faulthandler.dump_traceback_later(args.stack_every, repeat=True)
     objs = object_sources(args.objects)
     if args.only:
         keep = set(args.only.split(","))
