@@ -37,8 +37,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from recon.backends import BackendResult, FusionInput, Progress
-from recon.backends.neural_visibility import hidden_by_gripper, observed_vertices
-from recon.backends.tsdf import _largest_cluster
+from recon.backends.neural_visibility import hidden_by_gripper, object_box, observed_vertices
 from robot.errors import InvalidInputError
 from robot.transforms import invert, transform_points
 
@@ -133,26 +132,6 @@ class NeuralConfig:
     """Seed of the ray sampling and backgrounds."""
 
 
-def _box(inputs: FusionInput, idx: list[int], c: NeuralConfig) -> tuple[F64, F64]:
-    K = inputs.K
-    pts = []
-    for i in idx:
-        d, m = inputs.depth_m[i], (inputs.object_masks[i] > 0) & (inputs.gripper_masks[i] == 0)
-        vs, us = np.nonzero(m & (d > 0))
-        if len(vs) == 0:
-            continue
-        sel = slice(None, None, max(len(vs) // 3000, 1))
-        z = d[vs[sel], us[sel]].astype(np.float64)
-        p_C = np.stack([(us[sel] - K[0, 2]) * z / K[0, 0], (vs[sel] - K[1, 2]) * z / K[1, 1], z], 1)
-        pts.append(transform_points(invert(inputs.X_CO[i]), p_C))
-    if not pts:
-        raise InvalidInputError("neural: every object mask is empty (nothing to reconstruct)")
-    P = _largest_cluster(np.concatenate(pts), 0.005)
-    lo, hi = np.percentile(P, 0.2, axis=0), np.percentile(P, 99.8, axis=0)
-    margin = max(c.margin_m, c.margin_fraction * float((hi - lo).max()))
-    return lo - margin, hi + margin
-
-
 class NeuralBackend:
     """The ``neural`` backend (see the module docstring)."""
 
@@ -221,7 +200,7 @@ class NeuralBackend:
             torch.set_num_threads(c.threads)
         gen = torch.Generator(device=device).manual_seed(c.seed)
         idx = sorted(set(np.linspace(0, n - 1, min(n, c.max_frames)).round().astype(int).tolist()))
-        lo, hi = _box(inputs, idx, c)
+        lo, hi = object_box(inputs, idx, c.margin_m, c.margin_fraction)
         fine = grid_shape(hi - lo, c.resolution)
         vox = float((hi - lo).max()) / (c.resolution - 1)
         hi = lo + (np.array(fine) - 1) * vox

@@ -1,6 +1,8 @@
-"""What the frames of a neural-backend scan see: the space hidden behind the gripper, and
-which surface vertices some frame observed.
+"""What the frames of a neural-backend scan see: the object's box, the space hidden behind
+the gripper, and which surface vertices some frame observed.
 
+- :func:`object_box`: the box in O the field covers: the masked depth points (off the
+  gripper) of the used frames, largest cluster, 0.2-99.8 percentiles, plus a margin.
 - :func:`hidden_by_gripper`: grid points that lie behind the gripper in some frame (along
   the gripper mask's core pixels, from their measured depth up to where the ray meets the
   trained density) and that no training ray reaches with transmittance above
@@ -18,12 +20,38 @@ import numpy as np
 from numpy.typing import NDArray
 
 from recon.backends import FusionInput
-from robot.transforms import transform_points
+from recon.backends.tsdf import _largest_cluster
+from robot.errors import InvalidInputError
+from robot.transforms import invert, transform_points
 
 if TYPE_CHECKING:
     from recon.backends.neural import NeuralConfig
 
 F64 = NDArray[np.float64]
+
+
+def object_box(
+    inputs: FusionInput, idx: list[int], margin_m: float, margin_fraction: float
+) -> tuple[F64, F64]:
+    """Corners ``(lo, hi)`` in O of the box around the object points seen by frames ``idx``,
+    grown by ``max(margin_m, margin_fraction * longest side)``."""
+    K = inputs.K
+    pts = []
+    for i in idx:
+        d, m = inputs.depth_m[i], (inputs.object_masks[i] > 0) & (inputs.gripper_masks[i] == 0)
+        vs, us = np.nonzero(m & (d > 0))
+        if len(vs) == 0:
+            continue
+        sel = slice(None, None, max(len(vs) // 3000, 1))
+        z = d[vs[sel], us[sel]].astype(np.float64)
+        p_C = np.stack([(us[sel] - K[0, 2]) * z / K[0, 0], (vs[sel] - K[1, 2]) * z / K[1, 1], z], 1)
+        pts.append(transform_points(invert(inputs.X_CO[i]), p_C))
+    if not pts:
+        raise InvalidInputError("neural: every object mask is empty (nothing to reconstruct)")
+    P = _largest_cluster(np.concatenate(pts), 0.005)
+    lo, hi = np.percentile(P, 0.2, axis=0), np.percentile(P, 99.8, axis=0)
+    margin = max(margin_m, margin_fraction * float((hi - lo).max()))
+    return lo - margin, hi + margin
 
 
 def hidden_by_gripper(
