@@ -121,7 +121,9 @@ def score(
     return row
 
 
-def renders(backends: dict[str, NeuralBackend], inputs: FusionInput, path: Path, views: int = 2) -> Path:
+def renders(
+    backends: dict[str, NeuralBackend], inputs: FusionInput, path: Path, views: int = 2, tile: int = 256
+) -> Path:
     """The trained fields of the variants side by side (rows: views, columns: variants), white background."""
     from recon.backends.neural_render import render_image
 
@@ -136,10 +138,12 @@ def renders(backends: dict[str, NeuralBackend], inputs: FusionInput, path: Path,
         half = int(max(vs.max() - vs.min(), us.max() - us.min()) * 0.8) + 10
         v0, u0 = max(c[0] - half, 0), max(c[1] - half, 0)
         crop = (slice(v0, min(v0 + 2 * half, H)), slice(u0, min(u0 + 2 * half, W)))
-        tiles = [inputs.rgb[f][crop]]
-        for b in backends.values():
-            img = render_image(b.field, inputs.K, invert(inputs.X_CO[f]), (H, W))
-            tiles.append(img[crop])
+        imgs = [inputs.rgb[f]]
+        imgs += [render_image(b.field, inputs.K, invert(inputs.X_CO[f]), (H, W)) for b in backends.values()]
+        # every tile the same size, whatever the crop (it is clipped at the image border)
+        tiles = [
+            np.asarray(Image.fromarray(np.ascontiguousarray(i[crop])).resize((tile, tile))) for i in imgs
+        ]
         rows.append(np.concatenate(tiles, 1))
     sheet = Image.fromarray(np.concatenate(rows, 0))
     draw = ImageDraw.Draw(sheet)
@@ -210,7 +214,11 @@ def run_object(
         rows.append(row)
         print(row, flush=True)
     if png_dir is not None:
-        renders(trained, inputs, png_dir / f"neural_ablation_{label}.png")
+        try:  # a failed picture must not lose the rows
+            png = renders(trained, inputs, png_dir / f"neural_ablation_{label}.png")
+            print(f"  renders: {png}", flush=True)
+        except Exception as exc:
+            print(f"  renders failed: {type(exc).__name__}: {exc}", flush=True)
     return rows
 
 
