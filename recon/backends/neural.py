@@ -29,7 +29,8 @@ volume emptied and enclosed cavities filled. Runs on CUDA when available, with n
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -130,6 +131,18 @@ class NeuralConfig:
     measured 4x faster than two (OpenMP threads spin waiting for each other)."""
     seed: int = 0
     """Seed of the ray sampling and backgrounds."""
+
+
+def neural_config(values: Mapping[str, Any]) -> NeuralConfig:
+    """A :class:`NeuralConfig` from a job's or the CLI's ``{field: value}`` (the rest default);
+    an unknown field is an :class:`InvalidInputError` naming it and the known ones."""
+    known = {f.name for f in fields(NeuralConfig)}
+    bad = sorted(set(values) - known)
+    if bad:
+        raise InvalidInputError(
+            f"neural: unknown setting(s) {', '.join(bad)}; known: {', '.join(sorted(known))}"
+        )
+    return NeuralConfig(**dict(values))
 
 
 class NeuralBackend:

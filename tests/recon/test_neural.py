@@ -3,13 +3,19 @@ from three dozen views with a fake gripper in front of part of it) trained on th
 
 from __future__ import annotations
 
+import json
+import shutil
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
 from recon.backends import BACKENDS, FusionInput  # noqa: E402
+from recon.backends.neural import NeuralConfig  # noqa: E402
 from recon.mesh import build_mesh  # noqa: E402
+from recon.pipeline import ReconResult, reconstruct  # noqa: E402
 
 R = 0.04
 FINGERS = [  # fake gripper fingers in O (lo, hi), 8 mm off the sphere: they hide part of it from many views
@@ -71,16 +77,24 @@ def sphere_scene(n_views: int = 36, size: int = 128, f: float = 300.0, dist: flo
     return FusionInput(K, rgbs, depths, objs, grips, X_CO, [inside] * n_views)
 
 
+def test_neural_config_from_a_mapping_names_unknown_settings() -> None:
+    from recon.backends.neural import neural_config
+    from robot.errors import InvalidInputError
+
+    assert neural_config({"iterations": 7}).iterations == 7
+    with pytest.raises(InvalidInputError, match="itterations"):
+        neural_config({"itterations": 7})
+
+
 def test_neural_is_registered() -> None:
     assert "neural" in BACKENDS.names()
+    from recon.backends.neural import NeuralBackend
+
     b = BACKENDS.create("neural", resolution=32, iterations=1)
+    assert isinstance(b, NeuralBackend)
     assert b.config.alpha_transparent and b.config.exclude_gripper and b.config.depth_weight > 0
 
 
-@pytest.mark.xfail(
-    reason="issue 8 open: the surface is closed but median 1.04 mm / p99 2.75 mm from the sphere (target 2 mm)",
-    strict=False,
-)
 def test_sphere_behind_fake_gripper_trains_fast_and_closed_within_2mm() -> None:
     from scipy.spatial import cKDTree
     from trimesh.sample import sample_surface
@@ -96,19 +110,45 @@ def test_sphere_behind_fake_gripper_trains_fast_and_closed_within_2mm() -> None:
         iterations=500,
         rays_per_batch=1024,
         gripper_dilate_px=1,
-        max_train_s=55.0,
         device="cpu",
         threads=1,
     )
     res = backend.reconstruct(scene)
-    assert res.info["train_s"] < 60.0
+    # an iteration budget (no wall-clock cap), so the result does not depend on the load;
+    # the CPU time it takes: ~38 s on this machine
+    assert res.info["iterations"] == 500 and res.info["train_cpu_s"] < 60.0, res.info
     mesh = build_mesh(res.vertices, res.faces, res.vertex_observed)
     assert mesh.checks["ok"], mesh.checks  # closed, manifold, positive volume
     m = mesh.mesh.copy()
     m.apply_translation(mesh.X_OOc[:3, 3])  # back to O
-    radial = np.abs(np.linalg.norm(sample_surface(m, 20000, seed=0)[0], axis=1) - R)
+    signed = np.linalg.norm(sample_surface(m, 20000, seed=0)[0], axis=1) - R
+    assert abs(np.median(signed)) < 0.0005, np.median(signed)  # no systematic level offset
+    radial = np.abs(signed)
     q = np.random.default_rng(1).normal(size=(20000, 3))
     q = q / np.linalg.norm(q, axis=1, keepdims=True) * R
     to_rec, _ = cKDTree(sample_surface(m, 100000, seed=2)[0]).query(q)
     assert np.percentile(radial, 99) < 0.002, np.percentile(radial, [50, 99, 100])
     assert np.percentile(to_rec, 99) < 0.002, np.percentile(to_rec, [50, 99, 100])
+
+
+def test_recon_config_neural_section_reaches_the_backend(
+    scan_dir: Path, recon_run: ReconResult, tmp_path: Path
+) -> None:
+    """``ReconConfig.neural`` configures the ``neural`` fusion stage (the run resumes the shared
+    run's segmentation and tracking, so only a small field trains)."""
+    from tests.recon.conftest import fast_config
+
+    out = tmp_path / "run"
+    for sub in ("segmentation", "tracking"):
+        shutil.copytree(recon_run.out_dir / sub, out / sub)
+        (out / "stages").mkdir(exist_ok=True)
+        shutil.copy(recon_run.out_dir / "stages" / f"{sub}.json", out / "stages")
+    cfg = fast_config()
+    cfg.backend, cfg.texture_enabled = "neural", False
+    cfg.neural = NeuralConfig(resolution=40, coarse_resolution=20, iterations=150, rays_per_batch=1024)
+    res = reconstruct(scan_dir, out, cfg)
+    rep = res.report
+    assert set(rep["resumed"]) >= {"segmentation", "tracking"}, rep["resumed"]
+    info = json.loads((out / "stages" / "fusion.json").read_text())["info"]
+    assert info["iterations"] == 150 and max(info["grid_shape"]) == 40, info
+    assert rep["backend"] == "neural" and rep["watertight"], rep
