@@ -28,6 +28,7 @@ import argparse
 import os
 import tempfile
 import time
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -155,11 +156,36 @@ def renders(
     return path
 
 
+def capture(cfg: Any, scan: Path) -> AbstractContextManager[None]:
+    """The scripted capture; an object wider than the stroke (the YCB bowl) is held by its rim
+    instead (the grasps :mod:`recon.identification` tries, in turn). Returns a context that
+    makes the scripted capture use the same grasp again."""
+    from recon.identification import _grasp_plans, _scripted_grasp
+    from robot.errors import GraspError
+    from robot.sim.scripted_capture import run_scripted_capture
+
+    try:
+        run_scripted_capture(cfg, scan, overwrite=True)
+        return nullcontext()
+    except GraspError as exc:
+        print(f"  top grasp failed ({exc}); trying rim grasps", flush=True)
+        err: Exception = exc
+    for kind, grasp in _grasp_plans(0.02)[1:]:
+        try:
+            with _scripted_grasp(grasp):
+                run_scripted_capture(cfg, scan, overwrite=True)
+            print(f"  captured with a {kind} grasp", flush=True)
+            return _scripted_grasp(grasp)
+        except GraspError as exc:
+            err = exc
+    raise err
+
+
 def run_object(
     label: str, source: str, work: Path, cfg: NeuralConfig, samples: int, png_dir: Path | None
 ) -> list[dict[str, Any]]:
     """Capture, reconstruct with tsdf, train the four variants and score them."""
-    from robot.sim.scripted_capture import ScriptedCaptureConfig, run_scripted_capture
+    from robot.sim.scripted_capture import ScriptedCaptureConfig
 
     scan = work / f"scan_{label}"
     if not (scan / "meta.json").is_file():
@@ -170,8 +196,8 @@ def run_object(
             mass_kg=mass,
             density_kg_m3=DEFAULT_DENSITY_KG_M3 if mass is None and Path(source).exists() else None,
         )
-        run_scripted_capture(cap_cfg, scan, overwrite=True)
-        write_initial_observation(cap_cfg, scan)
+        with capture(cap_cfg, scan):  # the grasp it used, for the initial observation's placement
+            write_initial_observation(cap_cfg, scan)
     ds = ScanDataset(scan)
     run = work / f"recon_{label}"
     t0 = time.perf_counter()
