@@ -28,6 +28,7 @@ import argparse
 import os
 import tempfile
 import time
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -39,15 +40,15 @@ import trimesh
 from PIL import Image, ImageDraw
 from scipy.spatial import cKDTree
 
-from bench.objects import object_sources
-from bench.recon import _reference
+from bench.objects import DEFAULT_DENSITY_KG_M3, object_sources
+from bench.recon import _mass, _reference, write_initial_observation
 from bench.report import write_results
 from recon.backends import FusionInput
 from recon.backends.neural import NeuralBackend, NeuralConfig
 from recon.dataset import ScanDataset, read_matrix
 from recon.mesh import MeshConfig, build_mesh, load_mesh
 from recon.metrics import MetricsConfig, evaluate
-from recon.pipeline import _read_masks, reconstruct
+from recon.pipeline import ReconConfig, _read_masks, reconstruct
 from recon.segmentation import gripper_volume_O
 from robot.transforms import invert
 
@@ -101,8 +102,14 @@ def score(
     samples: int,
 ) -> dict[str, Any]:
     """Mesh stage + metrics of a raw backend surface in O."""
+    t0 = time.perf_counter()
     res = build_mesh(verts, faces, observed, MeshConfig())
+    t1 = time.perf_counter()
     sc = evaluate(res.mesh, reference, MetricsConfig(n_samples=samples))
+    print(
+        f"  score: {len(faces)} raw faces, mesh {t1 - t0:.1f} s, metrics {time.perf_counter() - t1:.1f} s",
+        flush=True,
+    )
     X_ref_raw = np.asarray(sc["X_ref_recon"]) @ invert(res.X_OOc)
     row = {
         "chamfer_mm": sc["chamfer_mm"],
@@ -115,7 +122,9 @@ def score(
     return row
 
 
-def renders(backends: dict[str, NeuralBackend], inputs: FusionInput, path: Path, views: int = 2) -> Path:
+def renders(
+    backends: dict[str, NeuralBackend], inputs: FusionInput, path: Path, views: int = 2, tile: int = 256
+) -> Path:
     """The trained fields of the variants side by side (rows: views, columns: variants), white background."""
     from recon.backends.neural_render import render_image
 
@@ -130,10 +139,12 @@ def renders(backends: dict[str, NeuralBackend], inputs: FusionInput, path: Path,
         half = int(max(vs.max() - vs.min(), us.max() - us.min()) * 0.8) + 10
         v0, u0 = max(c[0] - half, 0), max(c[1] - half, 0)
         crop = (slice(v0, min(v0 + 2 * half, H)), slice(u0, min(u0 + 2 * half, W)))
-        tiles = [inputs.rgb[f][crop]]
-        for b in backends.values():
-            img = render_image(b.field, inputs.K, invert(inputs.X_CO[f]), (H, W))
-            tiles.append(img[crop])
+        imgs = [inputs.rgb[f]]
+        imgs += [render_image(b.field, inputs.K, invert(inputs.X_CO[f]), (H, W)) for b in backends.values()]
+        # every tile the same size, whatever the crop (it is clipped at the image border)
+        tiles = [
+            np.asarray(Image.fromarray(np.ascontiguousarray(i[crop])).resize((tile, tile))) for i in imgs
+        ]
         rows.append(np.concatenate(tiles, 1))
     sheet = Image.fromarray(np.concatenate(rows, 0))
     draw = ImageDraw.Draw(sheet)
@@ -145,21 +156,52 @@ def renders(backends: dict[str, NeuralBackend], inputs: FusionInput, path: Path,
     return path
 
 
+def capture(cfg: Any, scan: Path) -> AbstractContextManager[None]:
+    """The scripted capture; an object wider than the stroke (the YCB bowl) is held by its rim
+    instead (the grasps :mod:`recon.identification` tries, in turn). Returns a context that
+    makes the scripted capture use the same grasp again."""
+    from recon.identification import _grasp_plans, _scripted_grasp
+    from robot.errors import GraspError
+    from robot.sim.scripted_capture import run_scripted_capture
+
+    try:
+        run_scripted_capture(cfg, scan, overwrite=True)
+        return nullcontext()
+    except GraspError as exc:
+        print(f"  top grasp failed ({exc}); trying rim grasps", flush=True)
+        err: Exception = exc
+    for kind, grasp in _grasp_plans(0.02)[1:]:
+        try:
+            with _scripted_grasp(grasp):
+                run_scripted_capture(cfg, scan, overwrite=True)
+            print(f"  captured with a {kind} grasp", flush=True)
+            return _scripted_grasp(grasp)
+        except GraspError as exc:
+            err = exc
+    raise err
+
+
 def run_object(
     label: str, source: str, work: Path, cfg: NeuralConfig, samples: int, png_dir: Path | None
 ) -> list[dict[str, Any]]:
     """Capture, reconstruct with tsdf, train the four variants and score them."""
-    from robot.sim.scripted_capture import ScriptedCaptureConfig, run_scripted_capture
+    from robot.sim.scripted_capture import ScriptedCaptureConfig
 
     scan = work / f"scan_{label}"
     if not (scan / "meta.json").is_file():
-        run_scripted_capture(
-            ScriptedCaptureConfig(object_source=source, depth_noise=True), scan, overwrite=True
+        mass = _mass(label, source)
+        cap_cfg = ScriptedCaptureConfig(
+            object_source=source,
+            depth_noise=True,
+            mass_kg=mass,
+            density_kg_m3=DEFAULT_DENSITY_KG_M3 if mass is None and Path(source).exists() else None,
         )
+        with capture(cap_cfg, scan):  # the grasp it used, for the initial observation's placement
+            write_initial_observation(cap_cfg, scan)
     ds = ScanDataset(scan)
     run = work / f"recon_{label}"
     t0 = time.perf_counter()
-    rep = reconstruct(ds, run).report
+    rep = reconstruct(ds, run, ReconConfig(texture_enabled=False)).report  # no texture: scored on geometry
     ref = _reference(source)
     raw = load_mesh(run / "fusion/raw.ply")
     rows = [
@@ -182,19 +224,27 @@ def run_object(
     for name, switches in VARIANTS.items():
         vc = NeuralConfig(**{**asdict(cfg), **switches})
         b = NeuralBackend(vc)
-        res = b.reconstruct(inputs)
+        t0 = time.perf_counter()
+        res = b.reconstruct(
+            inputs, progress=lambda f, s: print(f"    {s}", flush=True) if "00/" in s else None
+        )
+        print(f"  {name}: reconstruct {time.perf_counter() - t0:.1f} s {res.info}", flush=True)
         trained[name] = b
         row = {
             "object": label,
             "variant": name,
             **score(res.vertices, res.faces, res.vertex_observed, ref, samples),
         }
-        row.update({"train_s": res.info["train_s"], "iterations": res.info["iterations"]})
+        row.update({k: res.info[k] for k in ("train_s", "train_cpu_s", "iterations")})
         row["samples_per_ray"] = res.info["samples_per_ray"]
         rows.append(row)
         print(row, flush=True)
     if png_dir is not None:
-        renders(trained, inputs, png_dir / f"neural_ablation_{label}.png")
+        try:  # a failed picture must not lose the rows
+            png = renders(trained, inputs, png_dir / f"neural_ablation_{label}.png")
+            print(f"  renders: {png}", flush=True)
+        except Exception as exc:
+            print(f"  renders failed: {type(exc).__name__}: {exc}", flush=True)
     return rows
 
 
@@ -210,8 +260,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--iterations", type=int, default=NeuralConfig.iterations)
     ap.add_argument("--rays", type=int, default=NeuralConfig.rays_per_batch)
     ap.add_argument("--max-train-s", type=float, default=NeuralConfig.max_train_s)
+    ap.add_argument("--stack-every", type=float, default=0.0, help="dump stacks every S seconds (0: off)")
     ap.add_argument("--work", type=Path, default=None, help="keep scans and runs here (default: a temp dir)")
     args = ap.parse_args(argv)
+    if args.stack_every > 0:  # where a stage hangs: every thread's stack to stderr
+        import faulthandler
+
+        faulthandler.dump_traceback_later(args.stack_every, repeat=True)
     objs = object_sources(args.objects)
     if args.only:
         keep = set(args.only.split(","))

@@ -35,6 +35,7 @@ import trimesh
 from PIL import Image
 
 from recon.backends import BACKENDS, FusionInput
+from recon.backends.neural import NeuralConfig
 from recon.backends.tsdf import TSDFConfig
 from recon.dataset import (
     INITIAL_OBSERVATION,
@@ -76,6 +77,8 @@ class ReconConfig:
     """Kinematic prior + ICP tracking."""
     tsdf: TSDFConfig = field(default_factory=TSDFConfig)
     """The ``tsdf`` backend."""
+    neural: NeuralConfig = field(default_factory=NeuralConfig)
+    """The ``neural`` backend."""
     mesh: MeshConfig = field(default_factory=MeshConfig)
     """Mesh clean-up, closing and decimation."""
     texture: TextureConfig = field(default_factory=TextureConfig)
@@ -284,9 +287,10 @@ def reconstruct(
     run.stage("tracking", [asdict(cfg.tracking), init_sig], ("segmentation",), track_stage)
     X_CO = [read_matrix(out / "tracking" / "ob_in_cam" / f"{i:06d}.txt", (4, 4)) for i in range(n)]
 
+    sections = {"tsdf": asdict(cfg.tsdf), "neural": asdict(cfg.neural)}  # each backend's own settings
+
     def fusion_stage(d: Path) -> dict[str, Any]:
-        section = asdict(cfg.tsdf) if cfg.backend == "tsdf" else {}
-        backend = BACKENDS.create(cfg.backend, **section)
+        backend = BACKENDS.create(cfg.backend, **sections.get(cfg.backend, {}))
         # the tsdf backend fuses at most max_frames evenly spaced frames: decode only those
         # (the PNG decode of every frame was ~a third of the stage)
         use = (
@@ -327,7 +331,7 @@ def reconstruct(
         np.save(d / "observed.npy", res.vertex_observed)
         return res.info
 
-    run.stage("fusion", [cfg.backend, asdict(cfg.tsdf)], ("tracking",), fusion_stage)
+    run.stage("fusion", [cfg.backend, sections.get(cfg.backend, {})], ("tracking",), fusion_stage)
 
     def mesh_stage(d: Path) -> dict[str, Any]:
         raw = load_mesh(out / "fusion" / "raw.ply")
