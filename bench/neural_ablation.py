@@ -28,7 +28,6 @@ import argparse
 import os
 import tempfile
 import time
-from contextlib import AbstractContextManager, nullcontext
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -40,8 +39,8 @@ import trimesh
 from PIL import Image, ImageDraw
 from scipy.spatial import cKDTree
 
-from bench.objects import DEFAULT_DENSITY_KG_M3, object_sources
-from bench.recon import _mass, _reference, write_initial_observation
+from bench.objects import object_sources
+from bench.recon import _reference, capture_object
 from bench.report import write_results
 from recon.backends import FusionInput
 from recon.backends.neural import NeuralBackend, NeuralConfig
@@ -156,48 +155,13 @@ def renders(
     return path
 
 
-def capture(cfg: Any, scan: Path) -> AbstractContextManager[None]:
-    """The scripted capture; an object wider than the stroke (the YCB bowl) is held by its rim
-    instead (the grasps :mod:`recon.identification` tries, in turn). Returns a context that
-    makes the scripted capture use the same grasp again."""
-    from recon.identification import _grasp_plans, _scripted_grasp
-    from robot.errors import GraspError
-    from robot.sim.scripted_capture import run_scripted_capture
-
-    try:
-        run_scripted_capture(cfg, scan, overwrite=True)
-        return nullcontext()
-    except GraspError as exc:
-        print(f"  top grasp failed ({exc}); trying rim grasps", flush=True)
-        err: Exception = exc
-    for kind, grasp in _grasp_plans(0.02)[1:]:
-        try:
-            with _scripted_grasp(grasp):
-                run_scripted_capture(cfg, scan, overwrite=True)
-            print(f"  captured with a {kind} grasp", flush=True)
-            return _scripted_grasp(grasp)
-        except GraspError as exc:
-            err = exc
-    raise err
-
-
 def run_object(
     label: str, source: str, work: Path, cfg: NeuralConfig, samples: int, png_dir: Path | None
 ) -> list[dict[str, Any]]:
     """Capture, reconstruct with tsdf, train the four variants and score them."""
-    from robot.sim.scripted_capture import ScriptedCaptureConfig
-
     scan = work / f"scan_{label}"
     if not (scan / "meta.json").is_file():
-        mass = _mass(label, source)
-        cap_cfg = ScriptedCaptureConfig(
-            object_source=source,
-            depth_noise=True,
-            mass_kg=mass,
-            density_kg_m3=DEFAULT_DENSITY_KG_M3 if mass is None and Path(source).exists() else None,
-        )
-        with capture(cap_cfg, scan):  # the grasp it used, for the initial observation's placement
-            write_initial_observation(cap_cfg, scan)
+        capture_object(label, source, scan)
     ds = ScanDataset(scan)
     run = work / f"recon_{label}"
     t0 = time.perf_counter()

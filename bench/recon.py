@@ -174,38 +174,16 @@ def _mass(label: str, source: str) -> float | None:
     return None
 
 
-def _grasp_plans() -> list[tuple[str, Any]]:
-    """(kind, grasp) for the scripted capture, tried in turn: its top grasp, then rim grasps
-    (recon.identification.rim_grasp) in RIM_AZIMUTHS_RAD, for objects a centred top grasp cannot hold."""
-    from recon.identification import RIM_AZIMUTHS_RAD, rim_grasp
-
-    def rim(azimuth: float) -> Any:
-        def grasp(
-            asset: Any, X_WO: np.ndarray, cfg: Any, max_opening_m: float, finger_length_m: float
-        ) -> Any:
-            return rim_grasp(asset, X_WO, cfg.cell.scene.gripper, 0.02, azimuth)
-
-        grasp.kind = "rim"  # type: ignore[attr-defined]
-        return grasp
-
-    return [("top", None), *[(f"rim_{np.degrees(a):.0f}", rim(a)) for a in RIM_AZIMUTHS_RAD]]
-
-
-def run_object(
-    label: str,
-    source: str,
-    work: Path,
-    samples: int,
-    capture_hz: float,
-    initial: bool = True,
-    renders: Path | None = None,
-) -> dict[str, Any]:
-    """Capture, reconstruct and score one object (a mesh of unknown mass: bench.objects.DEFAULT_DENSITY_KG_M3).
-
-    The scripted capture records the stage observation before the pick (``initial_observation.npz``)
-    unless ``initial`` is false; a grasp that fails (GraspError / PlanningError) is retried with the
-    next of :func:`_grasp_plans`."""
+def capture_object(
+    label: str, source: str, dataset_dir: Path, capture_hz: float = 30.0, initial: bool = True
+) -> tuple[Any, str, list[str]]:
+    """Scan one object with the scripted capture (D415-like noise on) into ``dataset_dir``:
+    ``(capture result, grasp kind, failures)``. A mesh of unknown mass gets
+    bench.objects.DEFAULT_DENSITY_KG_M3; the stage observation before the pick is recorded
+    (``initial_observation.npz``) unless ``initial`` is false; a grasp that fails (GraspError /
+    PlanningError) is retried with the next of :func:`recon.identification.scripted_grasp_plans`."""
     from bench.objects import DEFAULT_DENSITY_KG_M3
+    from recon.identification import scripted_grasp_plans
     from robot.errors import GraspError, PlanningError
     from robot.sim.scripted_capture import ScriptedCaptureConfig, run_scripted_capture
 
@@ -219,15 +197,26 @@ def run_object(
         density_kg_m3=density,
         initial_observation=initial,
     )
-    failures = []
-    for kind, grasp in _grasp_plans():
+    failures: list[str] = []
+    for kind, grasp in scripted_grasp_plans():
         try:
-            cap = run_scripted_capture(cfg, work / f"scan_{label}", overwrite=True, grasp=grasp)
-            break
+            return run_scripted_capture(cfg, dataset_dir, overwrite=True, grasp=grasp), kind, failures
         except (GraspError, PlanningError) as exc:
             failures.append(f"{kind}: {exc}")
-    else:
-        raise GraspError(f"no scripted grasp could scan {label} ({'; '.join(failures)})")
+    raise GraspError(f"no scripted grasp could scan {label} ({'; '.join(failures)})")
+
+
+def run_object(
+    label: str,
+    source: str,
+    work: Path,
+    samples: int,
+    capture_hz: float,
+    initial: bool = True,
+    renders: Path | None = None,
+) -> dict[str, Any]:
+    """Capture (:func:`capture_object`), reconstruct and score one object."""
+    cap, kind, failures = capture_object(label, source, work / f"scan_{label}", capture_hz, initial)
     row = score_dataset(label, cap.dataset_dir, source, work, samples, renders)
     row["capture_wall_s"] = float(cap.wall_s)
     row["grasp_kind"] = kind

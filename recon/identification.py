@@ -19,8 +19,6 @@ simulator part (:mod:`recon.identification_sim`) records such samples in MuJoCo.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -315,7 +313,7 @@ class SimIdentification:
     wall_s: float
     """Wall time of pick + excitation + fit (s)."""
     grasp: str = "top"
-    """The grasp that held the object: ``"top"`` (scripted top grasp) or ``"rim"`` (:func:`rim_grasp`)."""
+    """The grasp that held the object: ``"top"`` (scripted top grasp) or ``"rim_<azimuth deg>"`` (:func:`rim_grasp`)."""
 
 
 # ---------------------------------------------------------------- grasps for the identification
@@ -420,21 +418,7 @@ RIM_AZIMUTHS_RAD: tuple[float, ...] = (np.pi, 0.0, np.pi / 2, -np.pi / 2)
 """Rim grasp directions tried in turn (from the object's axis, about W's z): the robot's side first."""
 
 
-@contextmanager
-def _scripted_grasp(grasp: Any) -> Iterator[None]:
-    """Make :class:`robot.sim.scripted_capture.ScriptedCapture` pick with ``grasp`` (same signature as
-    its ``top_grasp``) while one is constructed: the script has no grasp parameter of its own."""
-    import robot.sim.scripted_capture as sc
-
-    original = sc.top_grasp
-    sc.top_grasp = grasp
-    try:
-        yield
-    finally:
-        sc.top_grasp = original
-
-
-def _grasp_plans(rim_depth_m: float) -> list[tuple[str, Any]]:
+def scripted_grasp_plans(rim_depth_m: float = 0.02) -> list[tuple[str, Any]]:
     """(kind, grasp function) to try in order: the scripted top grasp unless it would close on
     nothing, then rim grasps in :data:`RIM_AZIMUTHS_RAD`; each takes ScriptedCapture's arguments."""
     from robot.errors import GraspError
@@ -446,13 +430,16 @@ def _grasp_plans(rim_depth_m: float) -> list[tuple[str, Any]]:
             raise GraspError(f"the top grasp of {asset.name} would close on nothing")
         return X_WG
 
+    top.kind = "top"  # type: ignore[attr-defined]
+
     def rim(azimuth: float) -> Any:
         def grasp(asset: Any, X_WO: F64, cfg: Any, max_opening_m: float, finger_length_m: float) -> F64:
             return rim_grasp(asset, X_WO, cfg.cell.scene.gripper, rim_depth_m, azimuth)
 
+        grasp.kind = "rim"  # type: ignore[attr-defined]  # ScriptedCapture.grasp_kind
         return grasp
 
-    return [("top", top), *[("rim", rim(a)) for a in RIM_AZIMUTHS_RAD]]
+    return [("top", top), *[(f"rim_{np.degrees(a):.0f}", rim(a)) for a in RIM_AZIMUTHS_RAD]]
 
 
 def identify_in_sim(
@@ -488,10 +475,9 @@ def identify_in_sim(
         grasp_force_n=grasp_force_n,
     )
     failures: list[str] = []
-    for kind, grasp in _grasp_plans(rim_depth_m):
+    for kind, grasp in scripted_grasp_plans(rim_depth_m):
         try:
-            with _scripted_grasp(grasp):
-                cap = ScriptedCapture(capture_cfg)
+            cap = ScriptedCapture(capture_cfg, grasp=grasp)
         except (GraspError, PlanningError) as exc:
             failures.append(f"{kind}: {exc}")
             continue

@@ -121,7 +121,7 @@ def test_rim_grasp_straddles_the_bowl_wall_where_a_centred_top_grasp_closes_on_n
 
 def test_identification_in_the_simulator_holds_a_bowl_by_its_rim() -> None:
     res = identify_in_sim("bowl")  # 150 mm across: wider than the stroke, no top grasp
-    assert res.grasp == "rim"
+    assert res.grasp.startswith("rim_")
     assert res.mass_error_pct < 2.0, res.mass_error_pct
     assert res.com_error_mm < 3.0, res.com_error_mm
     assert res.inertial_O.is_physical() and res.fit.n_samples > 1000
