@@ -18,15 +18,25 @@ def reconstruct_command(
     out: Annotated[Path, typer.Option("--out", help="run folder (resumes a run already there)")],
     backend: Annotated[str, typer.Option(help="reconstruction backend (see recon.backends)")] = "tsdf",
     target_faces: Annotated[int, typer.Option(help="decimate to about this many triangles")] = 20000,
+    neural: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--neural",
+            help="a neural backend setting FIELD=VALUE (NeuralConfig; VALUE as JSON, else a string); repeatable",
+        ),
+    ] = None,
 ) -> None:
     """Reconstruct a scan into a textured, watertight mesh (resumes finished stages)."""
+    from recon.backends.neural import neural_config
     from recon.pipeline import ReconConfig, reconstruct
     from server.cli import _errors, _progress
 
     cfg = ReconConfig(backend=backend)
     cfg.mesh.target_faces = target_faces
-    with _errors(), _progress(f"reconstruct {dataset.name}") as update:
-        res = reconstruct(dataset, out, cfg, progress=update)
+    with _errors():
+        cfg.neural = neural_config(_settings(neural or []))
+        with _progress(f"reconstruct {dataset.name}") as update:
+            res = reconstruct(dataset, out, cfg, progress=update)
     rep = res.report
     for stage, wall in rep["stage_wall_s"].items():
         typer.echo(f"{stage:13s} {wall:7.1f} s{'  (resumed)' if stage in rep['resumed'] else ''}")
@@ -34,6 +44,20 @@ def reconstruct_command(
     for key, rel in rep["visual"].items():
         typer.echo(f"{key}: {res.out_dir / rel}")
     typer.echo(f"report: {res.out_dir / 'report.json'}")
+
+
+def _settings(items: list[str]) -> dict[str, object]:
+    """``["iterations=800", "alpha_transparent=false"]`` -> ``{"iterations": 800, ...}``."""
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise typer.BadParameter(f"expected FIELD=VALUE, got {item!r}", param_hint="--neural")
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out
 
 
 def eval_command(

@@ -162,6 +162,7 @@ def _publish_asset(
 
 def run_reconstruct(ctx: JobContext) -> dict[str, Any]:
     """Scan -> recon pipeline (resumable in jobs/<id>/recon) -> asset."""
+    from recon.backends.neural import neural_config
     from recon.pipeline import ReconConfig, reconstruct
     from recon.prompts import Prompt
 
@@ -178,6 +179,10 @@ def run_reconstruct(ctx: JobContext) -> dict[str, Any]:
         raise JobError(f"scan {scan.id}: dataset {scan.dataset_dir} is missing or incomplete (no meta.json)")
     rcfg = ReconConfig(backend=cfg.get("backend", "tsdf"))
     rcfg.prompts = [Prompt(**p) for p in cfg.get("prompts", [])]
+    if cfg.get("neural"):  # the neural backend's settings (recon.backends.neural.NeuralConfig fields)
+        if not isinstance(cfg["neural"], dict):
+            raise JobError(f"config.neural must be an object of NeuralConfig fields, got {cfg['neural']!r}")
+        rcfg.neural = neural_config(cfg["neural"])
     out = ctx.store.area("jobs") / str(ctx.job_id) / "recon"
     ctx.progress(0.0, "reconstruct", f"reconstruct {scan.dataset_dir} with {rcfg.backend}")
     res = reconstruct(dataset, out, rcfg, progress=ctx.sub(0.0, 0.7).callback("reconstruct"))

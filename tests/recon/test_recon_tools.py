@@ -88,6 +88,10 @@ def test_cli_eval_and_import(scan_dir: Path, tmp_path: Path) -> None:
     assert r.exit_code == 2
     r = runner.invoke(app, ["reconstruct", str(tmp_path / "missing"), "--out", str(tmp_path / "o")])
     assert r.exit_code == 2
+    for bad in ("resolution", "no_such_field=1"):  # not FIELD=VALUE / not a NeuralConfig field: named
+        r = runner.invoke(app, ["reconstruct", str(scan_dir), "--out", str(tmp_path / "o"), "--neural", bad])
+        assert r.exit_code == 2 and bad.split("=")[0] in r.output, r.output
+    assert not (tmp_path / "o").exists()  # refused before anything ran
     src = _bundlesdf(scan_dir, tmp_path / "bsdf", [0, 1], poses=True)
     r = runner.invoke(app, ["import", str(src), "--out", str(tmp_path / "imp")])
     assert r.exit_code == 0, r.output
