@@ -20,9 +20,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from recon.backends import FusionInput
-from recon.backends.tsdf import _largest_cluster
-from robot.errors import InvalidInputError
-from robot.transforms import invert, transform_points
+from recon.backends.tsdf import object_points_O
+from robot.transforms import transform_points
 
 if TYPE_CHECKING:
     from recon.backends.neural import NeuralConfig
@@ -35,20 +34,7 @@ def object_box(
 ) -> tuple[F64, F64]:
     """Corners ``(lo, hi)`` in O of the box around the object points seen by frames ``idx``,
     grown by ``max(margin_m, margin_fraction * longest side)``."""
-    K = inputs.K
-    pts = []
-    for i in idx:
-        d, m = inputs.depth_m[i], (inputs.object_masks[i] > 0) & (inputs.gripper_masks[i] == 0)
-        vs, us = np.nonzero(m & (d > 0))
-        if len(vs) == 0:
-            continue
-        sel = slice(None, None, max(len(vs) // 3000, 1))
-        z = d[vs[sel], us[sel]].astype(np.float64)
-        p_C = np.stack([(us[sel] - K[0, 2]) * z / K[0, 0], (vs[sel] - K[1, 2]) * z / K[1, 1], z], 1)
-        pts.append(transform_points(invert(inputs.X_CO[i]), p_C))
-    if not pts:
-        raise InvalidInputError("neural: every object mask is empty (nothing to reconstruct)")
-    P = _largest_cluster(np.concatenate(pts), 0.005)
+    P = object_points_O(inputs, idx, "neural", exclude_gripper=True)
     lo, hi = np.percentile(P, 0.2, axis=0), np.percentile(P, 99.8, axis=0)
     margin = max(margin_m, margin_fraction * float((hi - lo).max()))
     return lo - margin, hi + margin

@@ -119,6 +119,30 @@ def _largest_cluster(P: F64, cell_m: float) -> F64:
     return P[keep]
 
 
+def object_points_O(
+    inputs: FusionInput, idx: list[int], who: str, exclude_gripper: bool = False, per_frame: int = 3000
+) -> F64:
+    """About ``per_frame`` masked object points of each frame in ``idx``, in O (m), the largest
+    5 mm-connected cluster of them; ``exclude_gripper`` also drops gripper-mask pixels. No point at
+    all is an InvalidInputError (``who`` names the stage)."""
+    K = inputs.K
+    pts = []
+    for i in idx:
+        d, m = inputs.depth_m[i], inputs.object_masks[i] > 0
+        if exclude_gripper:
+            m &= inputs.gripper_masks[i] == 0
+        vs, us = np.nonzero(m & (d > 0))
+        if len(vs) == 0:
+            continue
+        sel = slice(None, None, max(len(vs) // per_frame, 1))
+        z = d[vs[sel], us[sel]].astype(np.float64)
+        p_C = np.stack([(us[sel] - K[0, 2]) * z / K[0, 0], (vs[sel] - K[1, 2]) * z / K[1, 1], z], 1)
+        pts.append(transform_points(invert(inputs.X_CO[i]), p_C))
+    if not pts:
+        raise InvalidInputError(f"{who}: every object mask is empty (nothing to reconstruct)")
+    return _largest_cluster(np.concatenate(pts), 0.005)
+
+
 class TSDFBackend:
     """The ``tsdf`` backend (see the module docstring)."""
 
@@ -127,20 +151,7 @@ class TSDFBackend:
 
     def _grid(self, inputs: FusionInput, idx: list[int]) -> tuple[F64, float, tuple[int, int, int]]:
         c = self.config
-        K = inputs.K
-        pts = []
-        for i in idx:
-            d, m = inputs.depth_m[i], inputs.object_masks[i] > 0
-            vs, us = np.nonzero(m & (d > 0))
-            if len(vs) == 0:
-                continue
-            sel = slice(None, None, max(len(vs) // 3000, 1))
-            z = d[vs[sel], us[sel]].astype(np.float64)
-            p_C = np.stack([(us[sel] - K[0, 2]) * z / K[0, 0], (vs[sel] - K[1, 2]) * z / K[1, 1], z], 1)
-            pts.append(transform_points(invert(inputs.X_CO[i]), p_C))
-        if not pts:
-            raise InvalidInputError("fusion: every object mask is empty (nothing to reconstruct)")
-        P = _largest_cluster(np.concatenate(pts), 0.005)
+        P = object_points_O(inputs, idx, "fusion")
         lo, hi = np.percentile(P, 0.05, axis=0), np.percentile(P, 99.95, axis=0)
         size = float((hi - lo).max())
         vox = c.voxel_size_m or float(np.clip(size / c.voxels_across, c.min_voxel_m, c.max_voxel_m))
