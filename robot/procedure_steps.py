@@ -34,7 +34,7 @@ from robot.gripper import WSG50
 from robot.perception import WorkspaceLayout, support_points
 from robot.pointcloud import PointCloud, voxel_downsample
 from robot.registration import register, shift_grasp_if_moved
-from robot.transforms import invert, make_pose
+from robot.transforms import invert, make_pose, rot_z
 from robot.world_model import WorldModel
 
 if TYPE_CHECKING:
@@ -70,6 +70,35 @@ def half_turned(X_WG: NDArray[np.float64]) -> NDArray[np.float64]:
     """The same parallel-jaw grasp turned half a turn about its approach axis x (fingers swapped):
     another wrist solution for the same contact, used when the first one's lines fail."""
     return X_WG @ _HALF_TURN_X
+
+
+DROP_YAWS_RAD = (0.0, np.pi / 2, -np.pi / 2, np.pi)
+"""Turns of the held object about the vertical through its centre tried for the output-bin drop."""
+
+
+def drop_poses(
+    X_WG: NDArray[np.float64],
+    centre_W: NDArray[np.float64],
+    target_xy: Sequence[float],
+    offsets_xy: Sequence[tuple[float, float]] = ((0.0, 0.0),),
+) -> list[NDArray[np.float64]]:
+    """Gripper poses that carry an object held at ``X_WG`` with centre ``centre_W`` so the centre is over
+    ``target_xy`` (+ each offset), turned by each of :data:`DROP_YAWS_RAD` about the vertical through it.
+
+    Turning about the vertical (not the approach axis) keeps the object's bottom level and its footprint
+    over the drop point whatever the grasp; it gives the arm another wrist solution when the first is
+    out of reach. Order: offsets outer, turns inner (the grasp's own orientation at the centre first).
+    """
+    X_WG = np.asarray(X_WG, dtype=np.float64)
+    c = np.asarray(centre_W, dtype=np.float64)
+    if X_WG.shape != (4, 4) or c.shape != (3,):
+        raise ValueError(f"drop_poses: X_WG must be 4x4 and centre_W a 3-vector, got {X_WG.shape}, {c.shape}")
+    out: list[NDArray[np.float64]] = []
+    for dx, dy in offsets_xy:
+        goal = np.array([target_xy[0] + dx, target_xy[1] + dy, c[2]])
+        for yaw in DROP_YAWS_RAD:
+            out.append(make_pose(p=goal) @ make_pose(rot_z(yaw)) @ make_pose(p=-c) @ X_WG)
+    return out
 
 
 def stage_obstacle_points(
@@ -692,21 +721,30 @@ class Steps:
     def drop_into_output_bin(self, name: str, X_WG_pick: NDArray[np.float64], cloud: PointCloud) -> None:
         """Carry the held object over the output bin and let go a little above the rim."""
         cfg = self.config
-        X = X_WG_pick.copy()
         centre = cloud.points.mean(axis=0)
-        X[:2, 3] += np.asarray(self.layout.output_bin_center_xy_m) - centre[:2]
         rim_z = self.layout.bin_floor_z_m + float(self.layout.bin_inner_size_m[2])
-        X[2, 3] += rim_z - float(cloud.points[:, 2].min())  # the object's bottom at the rim ...
+        dz = rim_z - float(cloud.points[:, 2].min())  # the object's bottom at the rim ...
+        # the grasp's own orientation over the bin centre first; then the object turned about the
+        # vertical (another wrist solution); then drop points a quarter of the bin off its centre
+        ix, iy = (float(v) / 4 for v in self.layout.bin_inner_size_m[:2])
+        offsets = ((0.0, 0.0), (-ix, 0.0), (ix, 0.0), (0.0, -iy), (0.0, iy))
         self._sync()
         last: PlanningError | None = None
-        for clearance in (0.03, 0.07, 0.12):  # ... and this much above it
-            try:
-                traj, _ = self.planner.to_pose(self.cell.joint_positions(), _lifted(X, clearance), self.held)
+        traj: JointTrajectory | None = None
+        for i, X in enumerate(drop_poses(X_WG_pick, centre, self.layout.output_bin_center_xy_m, offsets)):
+            for clearance in (0.03, 0.07, 0.12):  # ... and this much above it
+                try:
+                    traj, _ = self.planner.to_pose(
+                        self.cell.joint_positions(), _lifted(X, dz + clearance), self.held
+                    )
+                    self.extra["output_bin_drop_pose"] = i
+                    break
+                except PlanningError as exc:
+                    last = exc
+            if traj is not None:
                 break
-            except PlanningError as exc:
-                last = exc
-        else:
-            raise PlanningError(f"cannot reach over the output bin: {last}")
+        if traj is None:
+            raise PlanningError(f"cannot reach over the output bin (any turn or drop point): {last}")
         self._run(traj)
         self._check_held("the transfer to the output bin")
         self.cell.gripper_open()

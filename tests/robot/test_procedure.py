@@ -60,3 +60,31 @@ def test_grasp_direction_helpers() -> None:
     toward_base = make_pose(rot_y(0.0) @ np.diag([-1.0, -1.0, 1.0]), [0.5, 0.0, 0.3])  # x along -x of W
     assert reaches_around(toward_base)
     assert not reaches_around(down)
+
+
+def test_drop_poses_keep_the_object_over_the_drop_point() -> None:
+    from robot.procedure_steps import DROP_YAWS_RAD, drop_poses
+    from robot.transforms import invert, rot_x, transform_points
+
+    X_WG = make_pose(rot_x(0.4) @ rot_y(1.2), [0.42, -0.2, 0.31])  # a tilted side grasp
+    c = np.array([0.45, -0.18, 0.28])
+    pts_W = c + np.array([[0.03, 0.0, -0.04], [-0.02, 0.05, 0.0], [0.0, -0.01, 0.06]])
+    pts_G = transform_points(invert(X_WG), pts_W)  # held rigidly
+    target = (0.1, 0.55)
+    offsets = ((0.0, 0.0), (0.04, -0.03))
+    poses = drop_poses(X_WG, c, target, offsets)
+    assert len(poses) == len(offsets) * len(DROP_YAWS_RAD)
+    np.testing.assert_allclose(poses[0][:3, :3], X_WG[:3, :3], atol=1e-12)  # own orientation first
+    yaws = []
+    for k, X in enumerate(poses):
+        moved = transform_points(X, pts_G)
+        dx, dy = offsets[k // len(DROP_YAWS_RAD)]
+        c_new = transform_points(X, transform_points(invert(X_WG), c[None]))[0]
+        np.testing.assert_allclose(c_new, [target[0] + dx, target[1] + dy, c[2]], atol=1e-12)
+        np.testing.assert_allclose(moved[:, 2], pts_W[:, 2], atol=1e-12)  # turned about the vertical only
+        R = X[:3, :3] @ X_WG[:3, :3].T
+        yaws.append(np.arctan2(R[1, 0], R[0, 0]))
+    np.testing.assert_allclose(np.cos(yaws[:4]), np.cos(DROP_YAWS_RAD), atol=1e-12)
+    np.testing.assert_allclose(np.sin(yaws[:4]), np.sin(DROP_YAWS_RAD), atol=1e-12)
+    with pytest.raises(ValueError, match="centre_W"):
+        drop_poses(X_WG, c[:2], target)
