@@ -88,3 +88,37 @@ def test_drop_poses_keep_the_object_over_the_drop_point() -> None:
     np.testing.assert_allclose(np.sin(yaws[:4]), np.sin(DROP_YAWS_RAD), atol=1e-12)
     with pytest.raises(ValueError, match="centre_W"):
         drop_poses(X_WG, c[:2], target)
+
+
+def test_a_turned_drop_pose_reaches_where_the_grasps_own_does_not() -> None:
+    """Over the output bin, a tilted grasp held 6 cm from the object's centre (a handle) is out of the
+    arm's reach in its own orientation; the object turned a quarter turn about the vertical is not."""
+    from robot.arm_planner import ArmPlanner, ArmPlannerConfig
+    from robot.errors import PlanningError
+    from robot.procedure_steps import drop_poses
+    from robot.sim import scan_run as sr
+    from robot.sim.cell import SimCell
+    from robot.transforms import rot_z
+
+    cell = SimCell(sr.SimRunConfig(objects=("mug",), seed=0).cell)
+    planner = ArmPlanner(
+        cell.model,
+        cell.data.qpos,
+        ArmPlannerConfig(sr.ARM_JOINTS, sr.ARM_VELOCITY_LIMITS, sr.ARM_ACCELERATION_LIMITS),
+    )
+    bc = np.asarray(sr.layout_of(cell.config.scene).output_bin_center_xy_m)
+    q0 = cell.joint_positions()
+
+    def reachable(X: np.ndarray) -> bool:
+        try:
+            planner.ik(X, q0, restarts=4)
+            return True
+        except PlanningError:
+            return False
+
+    z = 0.3274
+    c = np.array([bc[0], bc[1], z - 0.05])
+    X = make_pose(rot_z(np.deg2rad(225)) @ rot_y(np.pi / 4), [c[0] + 0.06, c[1], z])
+    poses = drop_poses(X, c, (float(bc[0]), float(bc[1])))
+    assert not reachable(poses[0])
+    assert reachable(poses[1])
