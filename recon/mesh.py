@@ -84,10 +84,39 @@ def mesh_checks(mesh: trimesh.Trimesh) -> dict[str, Any]:
         out["manifold"] = False
         out["manifold_error"] = str(exc)
     out["volume_m3"] = float(mesh.volume) if out["watertight"] else None
+    # a reader that merges vertices by position (OBJ with UV seams, the asset step) must get the
+    # same closed surface: no two distinct vertices may share a position
+    out["positions_unique"] = _coincident(mesh).size == 0
     out["ok"] = bool(
-        out["watertight"] and out["winding_consistent"] and out["manifold"] and (out["volume_m3"] or 0) > 0
+        out["watertight"]
+        and out["winding_consistent"]
+        and out["manifold"]
+        and out["positions_unique"]
+        and (out["volume_m3"] or 0) > 0
     )
     return out
+
+
+def _coincident(mesh: trimesh.Trimesh) -> NDArray[np.int64]:
+    """Indices of vertices that share their position (to 1 nm) with an earlier vertex."""
+    first, _ = trimesh.grouping.unique_rows(np.asarray(mesh.vertices), digits=9, keep_order=True)
+    dup = np.ones(len(mesh.vertices), dtype=bool)
+    dup[np.asarray(first, dtype=np.int64)] = False
+    return np.flatnonzero(dup).astype(np.int64)
+
+
+def _separate_coincident(mesh: trimesh.Trimesh, step_m: float = 2e-6) -> trimesh.Trimesh:
+    """Move each vertex that shares a position with another (a pinch left by decimation) ``step_m``
+    toward the centroid of its own neighbours, so that merging by position keeps the topology."""
+    dup = _coincident(mesh)
+    if dup.size == 0:
+        return mesh
+    v = np.array(mesh.vertices, dtype=np.float64)
+    nb = mesh.vertex_neighbors
+    for i in dup:  # a handful of vertices, not a hot path
+        d = v[list(nb[i])].mean(axis=0) - v[i] if len(nb[i]) else np.array([step_m, 0.0, 0.0])
+        v[i] += step_m * d / max(float(np.linalg.norm(d)), 1e-12)
+    return trimesh.Trimesh(v, np.asarray(mesh.faces), process=False)
 
 
 def _via_manifold(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
@@ -182,8 +211,8 @@ def _decimate(mesh: trimesh.Trimesh, target: int) -> tuple[trimesh.Trimesh, dict
             np.asarray(mesh.faces, np.int32),
             target_reduction=reduction,
         )
-        cand = _close(
-            trimesh.Trimesh(np.asarray(v, np.float64), np.asarray(f, np.int64), process=False), True
+        cand = _separate_coincident(
+            _close(trimesh.Trimesh(np.asarray(v, np.float64), np.asarray(f, np.int64), process=False), True)
         )
         chk = mesh_checks(cand)
         if chk["ok"]:
@@ -205,6 +234,7 @@ def build_mesh(
     mesh = _close(raw, c.keep_largest)
     if c.smooth_iterations > 0:
         trimesh.smoothing.filter_taubin(mesh, iterations=c.smooth_iterations)
+    mesh = _separate_coincident(mesh)
     before = mesh_checks(mesh)
     if not before["ok"]:
         raise MeshError(f"mesh: the fused surface is not closed and manifold after repair ({before})")

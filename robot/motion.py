@@ -60,8 +60,10 @@ class MotionPlannerConfig:
     repeats exactly; None leaves OMPL's own random seed. OMPL refuses 0."""
     timeout_s: float = 2.0
     """Default planning time budget (s) when ``plan`` gets none."""
-    simplify_time_s: float = 0.3
-    """Time budget (s) of OMPL's path simplification (shortcutting, vertex reduction)."""
+    simplify_time_s: float | None = None
+    """Time budget (s) of OMPL's path simplification (shortcutting, vertex reduction); None: until
+    it stops improving (``simplifyMax``), so that the path, like the seeded planner's, does not
+    depend on how busy the machine is (a time budget gave different paths under load)."""
     max_ee_step_m: float = 0.01
     """Edges are checked at steps that move no robot point more than this (m), bound by lever arms."""
     tool_extent_m: float = 0.2
@@ -282,7 +284,11 @@ class MotionPlanner:
             )
         path = ss.getSolutionPath()
         t0 = time.perf_counter()
-        og.PathSimplifier(si).simplify(path, self.config.simplify_time_s)
+        simplifier = og.PathSimplifier(si)
+        if self.config.simplify_time_s is None:
+            simplifier.simplifyMax(path)
+        else:
+            simplifier.simplify(path, self.config.simplify_time_s)
         _log.debug(
             "planned in %.3f s, simplified in %.3f s to %d states",
             ss.getLastPlanComputationTime(),

@@ -125,3 +125,25 @@ def test_mesh_closes_a_hole_larger_than_a_quad() -> None:
     res = build_mesh(np.asarray(s.vertices), np.asarray(s.faces)[keep], np.ones(len(s.vertices), bool))
     assert res.checks["watertight"] and res.checks["manifold"]
     assert abs(res.mesh.volume - s.volume) / s.volume < 0.01
+
+
+def test_coincident_vertices_are_separated_so_a_position_merge_stays_closed() -> None:
+    """Two closed boxes meeting along one edge (distinct vertices, same positions) are refused by the
+    checks (an OBJ reader merging by position would get an edge of four faces) until separated."""
+    from recon.mesh import _separate_coincident, mesh_checks
+    from robot.sim.objects import merged_geometry
+
+    a = trimesh.creation.box((0.02, 0.02, 0.02))
+    b = trimesh.creation.box((0.02, 0.02, 0.02))
+    b.apply_translation((0.02, 0.02, 0.0))  # a's edge at x = y = +0.01 is b's at x = y = -0.01
+    pinched = trimesh.Trimesh(
+        np.vstack([a.vertices, b.vertices]), np.vstack([a.faces, b.faces + len(a.vertices)]), process=False
+    )
+    before = mesh_checks(pinched)
+    assert before["watertight"] and not before["positions_unique"] and not before["ok"]
+    assert not merged_geometry(pinched).is_watertight
+    fixed = _separate_coincident(pinched)
+    after = mesh_checks(fixed)
+    assert after["positions_unique"] and after["watertight"]
+    assert merged_geometry(fixed).is_watertight
+    assert np.abs(fixed.vertices - pinched.vertices).max() < 1e-5

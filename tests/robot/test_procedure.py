@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -10,17 +12,25 @@ import pytest
 from recon.dataset import ScanDataset
 from robot.events import Event, GraspsChosen, ObjectFinished
 from robot.procedure import approach_bucket, reaches_around
-from robot.sim.scan_run import SimRunConfig, run_sim
+from robot.sim.scan_run import SimRunConfig, SimRunResult, run_sim
 from robot.transforms import make_pose, rot_y
 
 pytestmark = pytest.mark.slow
 
 
+def _run_loop(out: Path) -> tuple[SimRunResult, list[Event]]:
+    events: list[Event] = []
+    return run_sim(SimRunConfig(objects=("box", "can"), seed=0), out, events.append), events
+
+
 def test_loop_scans_two_objects_into_the_output_bin(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("SCANCELL_CACHE_DIR", str(tmp_path / "cache"))
-    events: list[Event] = []
-    result = run_sim(SimRunConfig(objects=("box", "can"), seed=0), tmp_path / "scans", events.append)
-    assert result.final_location == {"box": "output_bin", "can": "output_bin"}
+    # a fresh process: OMPL takes its seed only before its first random generator, so in a process
+    # where other tests planned already the run would not be the seed's run
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        result, events = pool.submit(_run_loop, tmp_path / "scans").result()
+    outcomes = [(r.name, r.outcome, r.reason, r.retries) for r in result.reports]
+    assert result.final_location == {"box": "output_bin", "can": "output_bin"}, outcomes
     scanned = [r for r in result.reports if r.outcome == "scanned"]
     assert len(scanned) == 2
     assert sorted(r.extra["sim_object"] for r in scanned) == ["box", "can"]
