@@ -45,7 +45,12 @@ class ValidationConfig:
     max_speed_m_s: float = 3.0
     """Largest allowed point speed at any time (a 5 cm drop reaches about 1 m/s)."""
     rest_speed_m_s: float = 1e-3
-    """The fastest point of the object must be slower than this at the end."""
+    """The fastest point of the object must be slower than this at the end: in MuJoCo its mean
+    speed over the last ``rest_window_s`` (how far it got, per second), since a body resting on
+    several convex pieces chatters in place at ~1 mm/s of instantaneous speed while going nowhere
+    (a reconstructed box: 1.5 mm/s instantaneous, 0.016 mm/s net, over 40 s)."""
+    rest_window_s: float = 1.0
+    """The window (s, at the end of ``settle_s``) over which MuJoCo's rest speed is measured."""
     max_penetration_m: float = 2e-3
     """Largest allowed penetration into the plane at the end."""
     height_tolerance_m: float = 3e-3
@@ -169,8 +174,12 @@ def validate_mujoco(
         z_low = min(_geom_min_z(model, data, g) for g in col)
         data.qpos[qadr + 2] += cfg.drop_height_m - z_low
         n = round(cfg.settle_s / cfg.mujoco_timestep_s)
-        finite, vmax = True, 0.0
+        n_window = max(1, min(n, round(cfg.rest_window_s / cfg.mujoco_timestep_s)))
+        finite, vmax, X_start = True, 0.0, None
         for k in range(0, n, cfg.check_every):
+            if X_start is None and k >= n - n_window:
+                X_start = _pose(data, bid)
+                t_start = k * cfg.mujoco_timestep_s
             mujoco.mj_step(model, data, nstep=min(cfg.check_every, n - k))
             qv = data.qvel[model.jnt_dofadr[model.body_jntadr[bid]] :][:6]
             if not (np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(qv))):
@@ -188,13 +197,28 @@ def validate_mujoco(
                 "rpy": list(rpy),
                 "finite": finite,
                 "max_speed_m_s": vmax,
-                "final_speed_m_s": _point_speed(qv[:3], qv[3:], r_max) if finite else np.inf,
+                "final_speed_m_s": _window_speed(X_start, X, vis, cfg.settle_s - t_start)
+                if finite and X_start is not None
+                else np.inf,
+                "final_instant_speed_m_s": _point_speed(qv[:3], qv[3:], r_max) if finite else np.inf,
                 "penetration_m": max(0.0, -min(dists, default=0.0), -low) if finite else np.inf,
                 "visual_height_m": float(trimesh.transform_points(vis, X)[:, 2].min()) if finite else np.inf,
                 "contacts": int(data.ncon),
             }
         )
     return _verdict(cfg, runs)
+
+
+def _pose(data: mujoco.MjData, bid: int) -> F64:
+    X = np.eye(4)
+    X[:3, :3], X[:3, 3] = data.xmat[bid].reshape(3, 3), data.xpos[bid]
+    return X
+
+
+def _window_speed(X_a: F64, X_b: F64, points_O: F64, dt: float) -> float:
+    """Largest displacement of the object's points between poses ``X_a`` and ``X_b``, per second."""
+    d = trimesh.transform_points(points_O, X_b) - trimesh.transform_points(points_O, X_a)
+    return float(np.linalg.norm(d, axis=1).max() / max(dt, 1e-9))
 
 
 def _geom_min_z(model: mujoco.MjModel, data: mujoco.MjData, g: int) -> float:
