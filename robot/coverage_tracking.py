@@ -84,6 +84,11 @@ class RegraspConfig:
     (:mod:`robot.inhand_registration`) before they update it."""
 
 
+_Pending = tuple[NDArray[np.float32], float, NDArray[np.float64], float, int, NDArray[np.uint8]]
+"""A display frame buffered until its grasp's in-hand alignment: depth, time, X_WG, opening, grasp
+index and the gripper mask (rasterised once, used by the alignment and by the map update)."""
+
+
 class CoverageTracker:
     """One object's confidence map and its history."""
 
@@ -114,7 +119,7 @@ class CoverageTracker:
         self.alignments: dict[int, InHandResult] = {}
         """Per display grasp: the in-hand correction of its ``X_GO`` (accepted or not)."""
         self._model: list[NDArray[np.float64]] = []
-        self._pending: list[tuple[NDArray[np.float32], float, NDArray[np.float64], float, int]] = []
+        self._pending: list[_Pending] = []
         self._pending_X_GO = np.eye(4)
 
     @property
@@ -140,9 +145,8 @@ class CoverageTracker:
         With in-hand alignment on, the first :attr:`InHandConfig.frames` frames of a grasp wait
         until its ``X_GO`` is corrected from them (:meth:`grasp_offset`), then all use the result."""
         if self.config.inhand.enabled and grasp_index not in self.alignments:
-            self._pending.append(
-                (depth_m, time_s, np.asarray(X_WG, dtype=np.float64), opening_m, grasp_index)
-            )
+            X = np.asarray(X_WG, dtype=np.float64)
+            self._pending.append((depth_m, time_s, X, opening_m, grasp_index, self._mask(X, opening_m)))
             self._pending_X_GO = np.asarray(X_GO, dtype=np.float64)
             if len(self._pending) >= self.config.inhand.frames:
                 self.finish_grasp(grasp_index)
@@ -165,8 +169,8 @@ class CoverageTracker:
             return self.alignments.get(grasp_index)
         res = self._align(frames, self._pending_X_GO)
         self.alignments[grasp_index] = res
-        for depth, t, X_WG, opening, k in frames:
-            self._apply(depth, t, X_WG, res.X_GO, opening, k)
+        for depth, t, X_WG, opening, k, mask in frames:
+            self._apply(depth, t, X_WG, res.X_GO, opening, k, mask)
         return res
 
     def _mask(self, X_WG: NDArray[np.float64], opening_m: float) -> NDArray[np.uint8]:
@@ -177,7 +181,7 @@ class CoverageTracker:
 
     def _align(
         self,
-        frames: list[tuple[NDArray[np.float32], float, NDArray[np.float64], float, int]],
+        frames: list[_Pending],
         X_GO: NDArray[np.float64],
     ) -> InHandResult:
         cfg, cam = self.config.inhand, self.camera
@@ -186,10 +190,8 @@ class CoverageTracker:
         radius = float(np.linalg.norm(pts_M - centre_M, axis=1).max()) + cfg.crop_margin_m
         centre_G = X_GO[:3, :3] @ centre_M + X_GO[:3, 3]
         P = [
-            observed_points_G(
-                depth, cam.K, cam.X_WC, X_WG, self._mask(X_WG, opening), centre_G, radius, cfg.pixel_step
-            )
-            for depth, _, X_WG, opening, _ in frames[:: max(cfg.frame_step, 1)]
+            observed_points_G(depth, cam.K, cam.X_WC, X_WG, mask, centre_G, radius, cfg.pixel_step)
+            for depth, _, X_WG, _, _, mask in frames[:: max(cfg.frame_step, 1)]
         ]
         return align_in_hand(np.vstack(P), pts_M, self.map.normals_M, X_GO, cfg)
 
@@ -201,9 +203,10 @@ class CoverageTracker:
         X_GO: NDArray[np.float64],
         opening_m: float,
         grasp_index: int,
+        mask: NDArray[np.uint8] | None = None,
     ) -> float:
         cam = self.camera
-        mask = self._mask(X_WG, opening_m)
+        mask = self._mask(X_WG, opening_m) if mask is None else mask
         X_WO = X_WG @ X_GO
         if grasp_index not in self.slipped_grasps:
             gain = self.map.update(depth_m, cam.K, cam.X_WC, X_WO, mask, (cam.height, cam.width))
