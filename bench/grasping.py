@@ -119,6 +119,14 @@ def loop_figures(name: str, source: str, out: Path, seed: int) -> dict[str, Any]
         # the pool's own pair, and what the perpendicular search (when it ran) found
         "pool_abs_dot": float(r.extra.get("pool_abs_dot", float("nan"))) if r else float("nan"),
         "perpendicular_search": str(r.extra.get("perpendicular_search", "not needed")) if r else "",
+        "perpendicular_search_tilted": str(r.extra.get("perpendicular_search_tilted", "not needed"))
+        if r
+        else "",
+        # how each pair display was shown (robot.display_choice) and the coverage after the pair
+        "pair_display": r.extra.get("pair_display", []) if r else [],
+        "second_grasp": r.extra.get("second_grasp", {}) if r else {},
+        "observed_after_pair": float(r.extra.get("observed_after_pair", float("nan"))) if r else float("nan"),
+        "display_grasps": int(r.extra.get("display_grasps", 0)) if r else 0,
         "display_attempts": attempted,
         "displays_held": held,
         "grasp_success": held / attempted if attempted else 0.0,

@@ -59,7 +59,8 @@ class CandidatesScored(Event):
 
 @dataclass
 class GraspsChosen(Event):
-    """The grasp(s) chosen for a purpose (``display_pair``, ``bin_pick``, ``stable``, ``regrasp``)."""
+    """The grasp(s) chosen for a purpose (``display_pair``, ``display_second`` (the pair's second grasp
+    re-chosen after the first display), ``bin_pick``, ``stable``, ``regrasp``, ``retry``)."""
 
     purpose: str
     X_WG: list[NDArray[np.float64]]

@@ -35,7 +35,9 @@ from numpy.typing import NDArray
 from recon.dataset import ScanDatasetWriter, ScanMeta
 from robot.arm_planner import ArmPlanner
 from robot.cell import Cell
+from robot.coverage_predict import DisplayModel
 from robot.coverage_tracking import CoverageTracker, RegraspConfig
+from robot.display_choice import choose_display, plan_pair_displays
 from robot.errors import GraspError, PlanningError, ScancellError
 from robot.events import CloudObserved, EventSink, Failure, GraspsChosen, ObjectFinished
 from robot.grasping import (
@@ -120,6 +122,13 @@ class ProcedureConfig:
     pair_max_abs_dot: float = 0.2
     """When the pool's pair has |x_1 . x_2| above this, pairs within it are searched among all
     filtered candidates (lazy feasibility in pair-cost order) and the best feasible one is used."""
+    pair_relaxed_abs_dots: tuple[float, ...] = (0.4, 0.6)
+    """When no feasible pair lies within ``pair_max_abs_dot``, these looser bounds are tried in turn
+    (only those below the pool pair's own |x_1 . x_2|)."""
+    tilted_y_rotations_deg: tuple[float, ...] = (-40.0, -20.0, 20.0, 40.0)
+    """When no pair within any bound is found, candidates are generated again with these rotations
+    about y (the approach tilted across the pads, deg; the thesis' grid uses none) and searched
+    the same way (empty: off). Low, flat objects (the l_block, 40 mm) have no feasible side grasp."""
     perpendicular_checks: int = 150
     """Most extra feasibility checks that search may make."""
     perpendicular_candidates: int = 1500
@@ -129,6 +138,21 @@ class ProcedureConfig:
     """Side grasps are displayed with the approach axis turned this far from ±y of W toward the
     display camera (deg), so that the object's far side, which faces along the turning axis and is
     otherwise seen edge-on only, shows too (0: across the camera's view, as in the thesis)."""
+    pair_display_choice: bool = True
+    """Choose each pair display's approach among :meth:`Steps.display_approach_options` by the
+    coverage predicted after the pair (:mod:`robot.display_choice`); off: the default display."""
+    pair_side_tilts_deg: tuple[float, ...] = (30.0, -30.0)
+    """Tilts toward the camera (deg; negative: away from it) a side grasp's display may use besides
+    its default: toward shows the far (fingertip) side, away the side next to the palm."""
+    second_grasp_min_dot: float = 0.9
+    """The second grasp may be re-chosen after the first display among candidates whose approach
+    axis is within this cosine of the planned one's (:meth:`ScanProcedure._second_grasp`)."""
+    second_grasp_candidates: int = 300
+    """Best-ranked such candidates predicted."""
+    second_grasp_checks: int = 20
+    """Most feasibility checks spent on replacing the planned second grasp."""
+    pair_display_min_gain: float = 0.005
+    """A non-default display is used only when predicted to beat the default by this fraction."""
     regrasp: RegraspConfig = field(default_factory=RegraspConfig)
     """Uncertainty-based regrasps (Method 2.5) and the confidence map."""
     write_frames_to_events: bool = False
@@ -253,13 +277,26 @@ class ScanProcedure:
             writer = self._open_dataset(name)
             self._initial_observation(writer, cloud0, X_WO)
             X_WO0 = X_WO
-            st.display_grasp(name, 0, X_WG_first, X_WO, cloud0, writer, flipped=False)
+            approach = self._pair_display(name, 0, X_WG_first, X_WO, X_WG_second)
+            st.display_grasp(name, 0, X_WG_first, X_WO, cloud0, writer, flipped=False, approach_W=approach)
             cloud1 = self._observe(name)
+            X_WG_planned = X_WG_second
             X_motion, X_WG_second, _ = st.reregister(name, cloud0, cloud1, X_WG_second)
             X_WO = X_motion @ X_WO0  # the motion is cloud0's (the in-hand push of grasp 0 included)
             X_WO_before = X_WO
+            X_WG_second = self._second_grasp(
+                name, X_WG_second, X_WG_second @ invert(X_WG_planned), X_WG_first, X_WO, cloud1
+            )
+            approach = self._pair_display(name, 1, X_WG_second, X_WO)
             _, X_WO = st.display_grasp(
-                name, 1, X_WG_second, X_WO, cloud1, writer, flipped=self.config.place_flipped
+                name,
+                1,
+                X_WG_second,
+                X_WO,
+                cloud1,
+                writer,
+                flipped=self.config.place_flipped,
+                approach_W=approach,
             )
             st.tracker.observed_after_pair = st.tracker.observed
             st.tracker.save(writer.stage, "coverage_after_pair.npz")
@@ -449,7 +486,21 @@ class ScanProcedure:
         st.extra["candidates_evaluated"] = int(cands.n_generated)
         st.extra["pool_abs_dot"] = _abs_dot(pair.first.X_WG, pair.second.X_WG)
         if st.extra["pool_abs_dot"] > cfg.pair_max_abs_dot:
-            pair = self._perpendicular_pair(cloud, cands, known, ok) or pair
+            found = self._perpendicular_pair(cloud, cands, known, ok, st.extra["pool_abs_dot"])
+            if found is None and cfg.tilted_y_rotations_deg:
+                # a low object has no feasible side grasp (the palm meets the stage): approaches
+                # tilted down across the pads keep the palm clear and are far from vertical
+                grid = dataclasses.replace(
+                    cfg.grasp,
+                    y_rotations_rad=tuple(float(np.deg2rad(a)) for a in cfg.tilted_y_rotations_deg),
+                )
+                tilted = generate_candidates(cloud, grid, st.geometry, obstacles=st.stage_obstacles())
+                found = self._perpendicular_pair(
+                    cloud, tilted, {}, ok, st.extra["pool_abs_dot"], grid, "perpendicular_search_tilted"
+                )
+                if found is not None and found.scored is not None:
+                    scored = found.scored
+            pair = found or pair
         st.extra["pair_abs_dot"] = _abs_dot(pair.first.X_WG, pair.second.X_WG)
         st.last_scored, st.last_cloud = scored, cloud
         st.emit_candidates(name, "display_pair", scored)
@@ -464,6 +515,124 @@ class ScanProcedure:
             )
         )
         return pair.first.X_WG, pair.second.X_WG
+
+    def _second_grasp(
+        self,
+        name: str,
+        X_WG: NDArray[np.float64],
+        X_shift: NDArray[np.float64],
+        X_WG_first: NDArray[np.float64],
+        X_WO: NDArray[np.float64],
+        cloud: PointCloud,
+    ) -> NDArray[np.float64]:
+        """The pair's second grasp, re-chosen on the map the first display left (eq. 4.19).
+
+        Candidates of the pair's plan (moved by ``X_shift`` with the planned grasp) that approach
+        like the planned one (``second_grasp_min_dot``) and stay as perpendicular to the first
+        are predicted (Alg. 2) with their default display; the planned grasp is kept unless one
+        is predicted to add ``pair_display_min_gain`` more, and a replacement must be feasible.
+        The turn about the approach axis matters: the fingers cover what the first display saw
+        only edge-on when the closing axis lies along its turning axis."""
+        st, cfg = self.steps, self.config
+        sc = st.last_scored
+        if not cfg.pair_display_choice or st.tracker is None or sc is None:
+            return X_WG
+        X_all = np.einsum("ij,njk->nik", X_shift, sc.candidates.X_WG)
+        x = X_all[:, :3, 0]
+        bound = max(cfg.pair_max_abs_dot, _abs_dot(X_WG_first, X_WG))
+        near = (
+            np.isfinite(sc.cost)
+            & (x @ X_WG[:3, 0] >= cfg.second_grasp_min_dot)
+            & (np.abs(x @ X_WG_first[:3, 0]) <= bound)
+        )
+        idx = np.flatnonzero(near)
+        idx = idx[np.argsort(sc.cost[idx], kind="stable")][: cfg.second_grasp_candidates]
+        if len(idx) == 0:
+            return X_WG
+        X = np.concatenate([X_WG[None], X_all[idx]])
+        same = np.flatnonzero(np.all(np.isclose(X_all[idx], X_WG[None], atol=1e-9), axis=(1, 2)))
+        planned_cost = float(sc.cost[idx[same[0]]]) if len(same) else float(np.median(sc.cost[idx]))
+        cost = np.concatenate([[planned_cost], sc.cost[idx]])
+        approach = np.stack([st.display_approach(Xi) for Xi in X])
+        point = np.asarray(st.display_point(), dtype=np.float64)
+        pred = st.tracker.predict(X, X_WO, cost, approach, point)
+        better = pred.delta_observed >= pred.delta_observed[0] + cfg.pair_display_min_gain
+        order = [int(j) for j in np.argsort(pred.additional_cost, kind="stable") if better[j]]
+        ok = st.feasible_display(X_WO, cloud)
+        for j in order[: cfg.second_grasp_checks]:
+            if ok(X[j]):
+                st.extra["second_grasp"] = {
+                    "replanned": True,
+                    "predicted_gain": round(float(pred.delta_observed[j]), 4),
+                    "planned_gain": round(float(pred.delta_observed[0]), 4),
+                    "candidates": len(X),
+                }
+                self.sink(
+                    GraspsChosen(
+                        name,
+                        self.cell.time_s(),
+                        "display_second",
+                        [X[j]],
+                        [float(pred.additional_cost[j])],
+                        {"predicted_gain": float(pred.delta_observed[j])},
+                    )
+                )
+                return X[j]
+        st.extra["second_grasp"] = {
+            "replanned": False,
+            "planned_gain": round(float(pred.delta_observed[0]), 4),
+            "better": len(order),
+            "candidates": len(X),
+        }
+        return X_WG
+
+    def _pair_display(
+        self,
+        name: str,
+        k: int,
+        X_WG: NDArray[np.float64],
+        X_WO: NDArray[np.float64],
+        X_WG_next: NDArray[np.float64] | None = None,
+    ) -> NDArray[np.float64] | None:
+        """The display approach of pair grasp ``k`` (None: its default), chosen by predicted coverage
+        (:mod:`robot.display_choice`): after the whole pair when the pair's next grasp
+        ``X_WG_next`` is given, else after this display on the map as it is. Options are tried best
+        first until one's display pose is reachable (the default is, by the pair's feasibility)."""
+        st, cfg = self.steps, self.config
+        if not cfg.pair_display_choice or st.tracker is None:
+            return None
+        tr = st.tracker
+        options = st.display_approach_options(X_WG)
+        if len(options) < 2 and X_WG_next is None:
+            return None
+        point = np.asarray(st.display_point(), dtype=np.float64)
+        X_OW = invert(X_WO)
+
+        def model(a: NDArray[np.float64]) -> DisplayModel:
+            return tr.display_model(a, point)
+
+        if X_WG_next is None:
+            ranked = choose_display(tr.map, X_OW @ X_WG, options, model, cfg.pair_display_min_gain)
+        else:
+            nxt = st.display_approach_options(X_WG_next)
+            ranked = plan_pair_displays(
+                tr.map, X_OW @ X_WG, X_OW @ X_WG_next, options, nxt, model, cfg.pair_display_min_gain
+            )
+        for opt in ranked:
+            if opt.index == 0 or st.display_reachable(X_WG, X_WO, opt.approach_W):
+                st.extra.setdefault("pair_display", []).append(
+                    {
+                        "grasp": k,
+                        "option": opt.index,
+                        "approach_W": [round(float(v), 4) for v in opt.approach_W],
+                        "predicted_observed": round(opt.predicted_observed, 4),
+                        "predicted_default": round(
+                            next(o.predicted_observed for o in ranked if o.index == 0), 4
+                        ),
+                    }
+                )
+                return None if opt.index == 0 else opt.approach_W
+        return None
 
     def _regrasps(
         self,
@@ -625,37 +794,57 @@ class ScanProcedure:
         )
 
     def _perpendicular_pair(
-        self, cloud: PointCloud, cands: CandidateSet, known: dict[int, bool], ok: FeasibleFn
+        self,
+        cloud: PointCloud,
+        cands: CandidateSet,
+        known: dict[int, bool],
+        ok: FeasibleFn,
+        pool_dot: float,
+        grid: GraspConfig | None = None,
+        key: str = "perpendicular_search",
     ) -> GraspPair | None:
         """The feasible pair of lowest (4.16) cost with |x_1 . x_2| <= ``pair_max_abs_dot`` among all
-        filtered candidates (feasibility checked lazily, the pool's results reused); None if none."""
+        filtered candidates (feasibility checked lazily, the pool's results reused); when there is
+        none, the same within each of ``pair_relaxed_abs_dots`` below ``pool_dot`` in turn (a flat
+        object has no feasible side grasp, but tilted ones beat a pair of near-parallel ones); None
+        if none. Each bound has its own budget of ``perpendicular_checks``; results are shared."""
         st, cfg = self.steps, self.config
         t = time.perf_counter()
         calls = 0
+        memo: dict[bytes, bool] = {}
 
         def reachable(X: NDArray[np.float64]) -> bool:
             nonlocal calls
-            calls += 1
-            return not reaches_around(X) and ok(X)
+            key = X.tobytes()
+            if key not in memo:
+                calls += 1
+                memo[key] = not reaches_around(X) and ok(X)
+            return memo[key]
 
-        try:
-            pair = select_grasp_pair(
-                cloud,
-                dataclasses.replace(cfg.grasp, max_pair_candidates=cfg.perpendicular_candidates),
-                st.geometry,
-                feasible=reachable,
-                candidates=cands,
-                max_abs_dot=cfg.pair_max_abs_dot,
-                known=known,
-                max_checks=cfg.perpendicular_checks,
-            )
-        except NoGraspError as exc:
-            st.extra["perpendicular_search"] = f"none: {exc}"
-            pair = None
-        else:
-            st.extra["perpendicular_search"] = "found"
-        st.extra["perpendicular_checks"] = calls
-        st.extra["perpendicular_ms"] = (time.perf_counter() - t) * 1e3
+        pair = None
+        bounds = [
+            cfg.pair_max_abs_dot,
+            *(b for b in cfg.pair_relaxed_abs_dots if cfg.pair_max_abs_dot < b < pool_dot),
+        ]
+        for bound in bounds:
+            try:
+                pair = select_grasp_pair(
+                    cloud,
+                    dataclasses.replace(grid or cfg.grasp, max_pair_candidates=cfg.perpendicular_candidates),
+                    st.geometry,
+                    feasible=reachable,
+                    candidates=cands,
+                    max_abs_dot=bound,
+                    known=known,
+                    max_checks=cfg.perpendicular_checks,
+                )
+            except NoGraspError as exc:
+                st.extra[key] = f"none: {exc}"
+                continue
+            st.extra[key] = "found" if bound == cfg.pair_max_abs_dot else f"found within {bound:g}"
+            break
+        st.extra[key.replace("search", "checks")] = calls
+        st.extra[key.replace("search", "ms")] = (time.perf_counter() - t) * 1e3
         return pair
 
     def _pool(

@@ -556,15 +556,18 @@ class Steps:
         point = np.asarray(self.display_point(), dtype=np.float64)
         return make_pose(R, point - x * p_G_centre[0])
 
-    def display_approach(self, X_WG: NDArray[np.float64]) -> NDArray[np.float64]:
+    def display_approach(
+        self, X_WG: NDArray[np.float64], tilt_deg: float | None = None
+    ) -> NDArray[np.float64]:
         """The default display approach axis of a grasp: down for top-ish grasps, else ±y of W,
-        turned toward the display camera by :attr:`ProcedureConfig.side_display_tilt_deg` (the
-        object's far side, which faces along the turning axis, is then seen too)."""
+        turned toward the display camera by ``tilt_deg`` (default
+        :attr:`ProcedureConfig.side_display_tilt_deg`; the object's far side, which faces along the
+        turning axis, is then seen too)."""
         a = X_WG[:3, 0]
         if a[2] < -0.5:
             return np.array([0.0, 0.0, -1.0])
         side = np.array([0.0, 1.0 if a[1] >= 0 else -1.0, 0.0])
-        tilt = float(np.deg2rad(self.config.side_display_tilt_deg))
+        tilt = float(np.deg2rad(self.config.side_display_tilt_deg if tilt_deg is None else tilt_deg))
         z_C = self.cell.cameras()[self.config.display_camera].X_WC[:3, 2]
         toward = -np.array([z_C[0], z_C[1], 0.0])
         toward -= (toward @ side) * side
@@ -573,6 +576,24 @@ class Steps:
             return side
         out = np.cos(tilt) * side + np.sin(tilt) * toward / n
         return out / np.linalg.norm(out)
+
+    def display_approach_options(self, X_WG: NDArray[np.float64]) -> list[NDArray[np.float64]]:
+        """The ways a pair grasp may be shown, its default display first: a side grasp also tilted
+        toward the camera by each of :attr:`ProcedureConfig.pair_side_tilts_deg`, a top grasp also
+        turned bottom-up toward it (:meth:`bottom_display_approaches` with the regrasps' tilts)."""
+        default = self.display_approach(X_WG)
+        out = [default]
+        if default[2] < -0.5:
+            out += self.bottom_display_approaches(
+                tuple(np.deg2rad(self.config.regrasp.bottom_display_tilts_deg))
+            )
+        else:
+            out += [self.display_approach(X_WG, t) for t in self.config.pair_side_tilts_deg]
+        keep: list[NDArray[np.float64]] = []
+        for a in out:  # a tilt of 0 (or the config's own) repeats the default
+            if all(float(a @ b) < 1.0 - 1e-9 for b in keep):
+                keep.append(a)
+        return keep
 
     def bottom_display_approaches(self, tilts_rad: tuple[float, ...]) -> list[NDArray[np.float64]]:
         """Display approach axes that turn a top grasp's object bottom (+x of G) toward the display
