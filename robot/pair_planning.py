@@ -125,7 +125,14 @@ class PairPlanner:
                 )
                 tilted = generate_candidates(cloud, grid, st.geometry, obstacles=st.stage_obstacles())
                 found = self._perpendicular_pair(
-                    cloud, tilted, {}, ok, st.extra["pool_abs_dot"], grid, "perpendicular_search_tilted"
+                    cloud,
+                    tilted,
+                    {},
+                    ok,
+                    st.extra["pool_abs_dot"],
+                    grid,
+                    "perpendicular_search_tilted",
+                    cfg.tilted_checks,
                 )
                 if found is not None and found.scored is not None:
                     scored = found.scored
@@ -272,12 +279,14 @@ class PairPlanner:
         pool_dot: float,
         grid: GraspConfig | None = None,
         key: str = "perpendicular_search",
+        max_checks: int | None = None,
     ) -> GraspPair | None:
         """The feasible pair of lowest (4.16) cost with |x_1 . x_2| <= ``pair_max_abs_dot`` among all
         filtered candidates (feasibility checked lazily, the pool's results reused); when there is
         none, the same within each of ``pair_relaxed_abs_dots`` below ``pool_dot`` in turn (a flat
         object has no feasible side grasp, but tilted ones beat a pair of near-parallel ones); None
-        if none. Each bound has its own budget of ``perpendicular_checks``; results are shared."""
+        if none. Each bound has its own budget of ``max_checks`` (default ``perpendicular_checks``);
+        feasibility results are shared between bounds."""
         st, cfg = self.steps, self.config
         t = time.perf_counter()
         calls = 0
@@ -285,11 +294,11 @@ class PairPlanner:
 
         def reachable(X: NDArray[np.float64]) -> bool:
             nonlocal calls
-            key = X.tobytes()
-            if key not in memo:
+            k = X.tobytes()
+            if k not in memo:
                 calls += 1
-                memo[key] = not reaches_around(X) and ok(X)
-            return memo[key]
+                memo[k] = not reaches_around(X) and ok(X)
+            return memo[k]
 
         pair = None
         bounds = [
@@ -306,7 +315,7 @@ class PairPlanner:
                     candidates=cands,
                     max_abs_dot=bound,
                     known=known,
-                    max_checks=cfg.perpendicular_checks,
+                    max_checks=cfg.perpendicular_checks if max_checks is None else max_checks,
                 )
             except NoGraspError as exc:
                 st.extra[key] = f"none: {exc}"

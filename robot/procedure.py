@@ -121,6 +121,10 @@ class ProcedureConfig:
     """When no pair within any bound is found, candidates are generated again with these rotations
     about y (the approach tilted across the pads, deg; the thesis' grid uses none) and searched
     the same way (empty: off). Low, flat objects (the l_block, 40 mm) have no feasible side grasp."""
+    tilted_checks: int = 400
+    """Feasibility checks per bound of that tilted search: most tilted candidates are out of reach
+    (close to the base, pointing down and away, the elbow would pass its limit), so it needs more
+    than ``perpendicular_checks`` (the l_block's perpendicular pair came at the 344th check, ~9 s)."""
     perpendicular_checks: int = 150
     """Most extra feasibility checks that search may make."""
     perpendicular_candidates: int = 1500
