@@ -103,8 +103,10 @@ def render_gripper_depth(
         for lo, hi in boxes:
             t0 = (lo - margin_m - o) * inv
             t1 = (hi + margin_m - o) * inv
-            tn = np.nanmax(np.minimum(t0, t1), axis=1)
-            tf = np.nanmin(np.maximum(t0, t1), axis=1)
+            near, far = np.minimum(t0, t1), np.maximum(t0, t1)
+            # fmax/fmin skip the NaN of a ray parallel to a slab that starts on it (0 * inf)
+            tn = np.fmax(np.fmax(near[:, 0], near[:, 1]), near[:, 2])
+            tf = np.fmin(np.fmin(far[:, 0], far[:, 1]), far[:, 2])
             hit = (tn <= tf) & (tf > 0)
             t_best = np.where(hit, np.minimum(t_best, np.maximum(tn, 0)), t_best)
         for r, x0, x1 in cyls:
