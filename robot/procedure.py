@@ -137,9 +137,10 @@ class ProcedureConfig:
     pair_display_choice: bool = True
     """Choose each pair display's approach among :meth:`Steps.display_approach_options` by the
     coverage predicted after the pair (:mod:`robot.display_choice`); off: the default display."""
-    pair_side_tilts_deg: tuple[float, ...] = (30.0, -30.0)
+    pair_side_tilts_deg: tuple[float, ...] = (15.0, 30.0, 45.0, -15.0, -30.0)
     """Tilts toward the camera (deg; negative: away from it) a side grasp's display may use besides
-    its default: toward shows the far (fingertip) side, away the side next to the palm."""
+    its default: toward shows the far (fingertip) side, away the side next to the palm. With (30, -30)
+    only, the can's pair saw 94.9 % (one voxel short: a third grasp); 15° gives it 98.0 %."""
     second_grasp_min_dot: float = 0.9
     """The second grasp may be re-chosen after the first display among candidates whose approach
     axis is within this cosine of the planned one's (:meth:`robot.pair_planning.PairPlanner.second_grasp`)."""
