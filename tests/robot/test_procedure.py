@@ -11,7 +11,7 @@ import pytest
 
 from recon.dataset import ScanDataset
 from robot.events import Event, GraspsChosen, ObjectFinished
-from robot.procedure import approach_bucket, reaches_around
+from robot.procedure import ProcedureConfig, approach_bucket, reaches_around
 from robot.sim.scan_run import SimRunConfig, SimRunResult, run_sim
 from robot.transforms import make_pose, rot_y
 
@@ -62,6 +62,34 @@ def test_loop_scans_two_objects_into_the_output_bin(tmp_path: Path, monkeypatch:
     finished = [e for e in events if isinstance(e, ObjectFinished)]
     assert len(finished) == len(result.reports)
     assert any(isinstance(e, GraspsChosen) and e.purpose == "display_pair" for e in events)
+
+
+def _run_box_default_displays(out: Path) -> tuple[SimRunResult, list[Event]]:
+    events: list[Event] = []
+    cfg = SimRunConfig(objects=("box",), seed=0, procedure=ProcedureConfig(pair_display_choice=False))
+    return run_sim(cfg, out, events.append), events
+
+
+def test_loop_regrasps_what_the_pair_left_unseen(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the thesis' default displays (no display choice) the box's pair leaves the second grasp's
+    finger patches seen only edge-on: the loop's regrasp (Method 2.5) is predicted to add coverage,
+    its display is recorded and the map ends above eq. 4.17's threshold."""
+    monkeypatch.setenv("SCANCELL_CACHE_DIR", str(tmp_path / "cache"))
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        result, events = pool.submit(_run_box_default_displays, tmp_path / "scans").result()
+    (r,) = result.reports
+    assert r.outcome == "scanned" and result.final_location == {"box": "output_bin"}, r.reason
+    assert r.dataset_dir is not None
+    ds = ScanDataset(r.dataset_dir)
+    cov = ds.meta.extra["coverage"]
+    assert cov["observed_after_pair"] < 0.95 <= cov["observed_final"]
+    assert len(ds.meta.grasps) >= 3
+    assert 2 in {rec.grasp_index for rec in ds.records}, "the regrasp's display was recorded"
+    gains = r.extra["regrasp_predicted_gain"]
+    assert gains and gains[0] > 0
+    regrasps = [e for e in events if isinstance(e, GraspsChosen) and e.purpose == "regrasp"]
+    assert regrasps and regrasps[0].terms["predicted_gain"] == pytest.approx(gains[0])
+    assert "pair_display" not in r.extra
 
 
 def test_grasp_direction_helpers() -> None:
