@@ -18,7 +18,9 @@ Per variant: ``floater_rate`` (share of the reconstructed surface, area-sampled,
 from the reconstruction), both on the backend's raw surface (before the mesh stage keeps
 the largest component, which would hide detached floaters) placed by the registration of
 the finished mesh; ``chamfer_mm`` of the finished (cleaned, closed) mesh as in
-:mod:`bench.recon`; ``train_s``. The TSDF row gives the same scores for comparison.
+:mod:`bench.recon`; ``train_s``; and, a second floater measure that also sees what stays below
+the mesh level (a fog), ``fog_opacity`` / ``fog_px_rate``: the opacity the field renders on
+held-out frames where they see no object (:func:`rendered_fog`). The TSDF row gives the same scores for comparison.
 ``--png`` writes renders of the four trained fields side by side (two training views).
 """
 
@@ -37,6 +39,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import trimesh
 from PIL import Image, ImageDraw
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from bench.objects import object_sources
@@ -121,6 +124,49 @@ def score(
     return row
 
 
+def rendered_fog(
+    backend: NeuralBackend, inputs: FusionInput, views: int = 3, object_px: int = 2, gripper_px: int = 3
+) -> dict[str, float]:
+    """Opacity the trained field renders where a held-out frame (one the backend did not train
+    on) sees no object: over the pixels whose ray crosses the field's box, outside the object
+    mask grown by ``object_px`` and the gripper mask grown by ``gripper_px`` (the same pixels for
+    every variant). ``fog_opacity``: their mean rendered opacity; ``fog_px_rate``: the share of
+    them rendered more than half opaque. A floater or fog off the object shows here even where
+    it stays below the mesh level (``floater_rate`` sees only the extracted surface)."""
+    import torch
+
+    from recon.backends.neural import training_frames
+    from recon.backends.neural_render import pixel_rays, ray_box, render
+
+    field, c = backend.field, backend.config
+    n = len(inputs.X_CO)
+    held = sorted(set(range(n)) - set(training_frames(n, c.max_frames)))
+    if not held:
+        return {"fog_opacity": float("nan"), "fog_px_rate": float("nan")}
+    frames = [held[int(k)] for k in np.linspace(0, len(held) - 1, views + 2)[1:-1].round()]
+    H, W = inputs.depth_m[0].shape
+    dev = field.lo.device
+    K = torch.as_tensor(inputs.K, dtype=torch.float32, device=dev)
+    vv, uu = np.mgrid[0:H, 0:W]
+    ops = []
+    for f in frames:
+        out = ndimage.binary_dilation(inputs.object_masks[f] > 0, iterations=object_px)
+        out |= ndimage.binary_dilation(inputs.gripper_masks[f] > 0, iterations=gripper_px)
+        u = torch.as_tensor(uu[~out], device=dev)
+        v = torch.as_tensor(vv[~out], device=dev)
+        X = torch.as_tensor(invert(inputs.X_CO[f]), dtype=torch.float32, device=dev)[None]
+        with torch.no_grad():
+            rays = pixel_rays(K, X, torch.zeros_like(u), u, v)
+            t_near, t_far = ray_box(rays, field.lo, field.hi)
+            hit = torch.nonzero(t_near < t_far).squeeze(1)
+            for s0 in range(0, len(hit), 16384):
+                sl = hit[s0 : s0 + 16384]
+                sub = pixel_rays(K, X, torch.zeros_like(u[sl]), u[sl], v[sl])
+                ops.append(render(field, sub, c.step_ratio * field.spacing, None, jitter=False).opacity.cpu())
+    op = torch.cat(ops).numpy() if ops else np.zeros(0)
+    return {"fog_opacity": float(op.mean()), "fog_px_rate": float((op > 0.5).mean())}
+
+
 def renders(
     backends: dict[str, NeuralBackend], inputs: FusionInput, path: Path, views: int = 2, tile: int = 256
 ) -> Path:
@@ -138,12 +184,14 @@ def renders(
         half = int(max(vs.max() - vs.min(), us.max() - us.min()) * 0.8) + 10
         v0, u0 = max(c[0] - half, 0), max(c[1] - half, 0)
         crop = (slice(v0, min(v0 + 2 * half, H)), slice(u0, min(u0 + 2 * half, W)))
-        imgs = [inputs.rgb[f]]
-        imgs += [render_image(b.field, inputs.K, invert(inputs.X_CO[f]), (H, W)) for b in backends.values()]
+        size = (crop[0].stop - v0, crop[1].stop - u0)
+        K = inputs.K.copy()
+        K[0, 2] -= u0  # render the crop only
+        K[1, 2] -= v0
+        imgs = [np.ascontiguousarray(inputs.rgb[f][crop])]
+        imgs += [render_image(b.field, K, invert(inputs.X_CO[f]), size) for b in backends.values()]
         # every tile the same size, whatever the crop (it is clipped at the image border)
-        tiles = [
-            np.asarray(Image.fromarray(np.ascontiguousarray(i[crop])).resize((tile, tile))) for i in imgs
-        ]
+        tiles = [np.asarray(Image.fromarray(i).resize((tile, tile))) for i in imgs]
         rows.append(np.concatenate(tiles, 1))
     sheet = Image.fromarray(np.concatenate(rows, 0))
     draw = ImageDraw.Draw(sheet)
@@ -199,6 +247,7 @@ def run_object(
             "variant": name,
             **score(res.vertices, res.faces, res.vertex_observed, ref, samples),
         }
+        row.update(rendered_fog(b, inputs))
         row.update({k: res.info[k] for k in ("train_s", "train_cpu_s", "iterations")})
         row["samples_per_ray"] = res.info["samples_per_ray"]
         rows.append(row)

@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from recon.backends import BackendResult, FusionInput, Progress
-from recon.backends.neural_visibility import hidden_by_gripper, object_box, observed_vertices
+from recon.backends.neural_visibility import object_box, observed_vertices, unseen_voxels
 from robot.errors import InvalidInputError
 from robot.transforms import invert, transform_points
 
@@ -92,7 +92,7 @@ class NeuralConfig:
     """Weight of the depth L1 loss (measured in final voxels); 0 turns depth supervision off."""
     max_frames: int = 60
     """Train on at most this many frames, evenly spaced."""
-    margin_fraction: float = 0.15
+    margin_fraction: float = 0.05
     """Box margin around the observed points, as a fraction of their longest side."""
     margin_m: float = 0.006
     """Smallest box margin (m)."""
@@ -111,16 +111,20 @@ class NeuralConfig:
     extracting the surface."""
     fill_cavities: bool = True
     """Fill enclosed empty cavities of the occupancy before extracting the surface."""
-    close_gripper_shadow: bool = False
-    """Count space behind the gripper (along the gripper mask's core pixels, eroded by
-    ``gripper_dilate_px + 1``, from their depth up to where the ray meets the object's
-    density) that no training ray sees (transmittance < ``seen_transmittance`` from the trained field) as
-    inside, as the TSDF path counts unseen space, to close the patches under the fingers.
-    Experimental, off: on the synthetic scene it also closes sheaths around the fingers."""
+    fill_unseen: bool = True
+    """Count box space that no camera ray sees (transmittance < ``seen_transmittance`` from the
+    trained field, for every pixel whose ray crosses the box; rays of gripper-mask pixels end at
+    their measured depth, the gripper being opaque) as inside, as the TSDF path counts unseen
+    space: it closes the face the object stood on and the patches under the fingers, which the
+    field alone leaves open (nothing trains there)."""
+    unseen_margin_m: float = 0.0015
+    """Unseen space is filled only within this margin of the observed points' box (0.05-99.95
+    percentiles), as the TSDF grid's faces close what was never seen beyond them (the face
+    the object stood on closes flat at the lowest observed points)."""
     seen_transmittance: float = 0.5
-    """A voxel counts as seen when some training ray reaches it with this transmittance."""
-    visibility_rays: int = 400_000
-    """Training rays (evenly drawn) rendered after training to find the seen voxels."""
+    """A voxel counts as seen when some ray reaches it with this transmittance."""
+    visibility_rays: int = 1_000_000
+    """Rays (evenly drawn from the box-crossing pixels) rendered after training to find the seen voxels."""
     max_train_s: float = 0.0
     """Stop training after this many wall-clock seconds (the iterations done so far are kept);
     0: no cap, ``iterations`` alone sets the budget, so results do not depend on the load."""
@@ -145,6 +149,12 @@ def neural_config(values: Mapping[str, Any]) -> NeuralConfig:
     return NeuralConfig(**dict(values))
 
 
+def training_frames(n: int, max_frames: int) -> list[int]:
+    """The frames the backend trains on: at most ``max_frames`` of ``n``, evenly spaced (the rest
+    are held out, e.g. for :mod:`bench.neural_ablation`'s rendered-opacity floater measure)."""
+    return sorted(set(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int).tolist()))
+
+
 class NeuralBackend:
     """The ``neural`` backend (see the module docstring)."""
 
@@ -154,23 +164,21 @@ class NeuralBackend:
         """The trained :class:`~recon.backends.neural_field.GridField` after :meth:`reconstruct`."""
 
     def _pools(self, inputs: FusionInput, idx: list[int], lo: F64, hi: F64) -> dict[str, Any]:
-        """Per used frame: which pixels train as object / as transparent (flat indices)."""
+        """Per used frame: which pixels train as object / as transparent, and which rays cross the box
+        (flat indices); the object masks and the grown gripper masks."""
         c = self.config
         H, W = inputs.depth_m[0].shape
         corners = np.array(
             [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
         )
-        obj_idx, bg_idx, grip_idx, alpha = [], [], [], []
+        obj_idx, bg_idx, vis_idx, alpha, gripd = [], [], [], [], []
         for k, i in enumerate(idx):
             grip = inputs.gripper_masks[i] > 0
             obj = (inputs.object_masks[i] > 0) & ~grip  # gripper masks take precedence
-            excl = np.zeros_like(grip)
-            if c.exclude_gripper:
-                excl = (
-                    ndimage.binary_dilation(grip, iterations=c.gripper_dilate_px)
-                    if c.gripper_dilate_px
-                    else grip
-                )
+            grown = (
+                ndimage.binary_dilation(grip, iterations=c.gripper_dilate_px) if c.gripper_dilate_px else grip
+            )
+            excl = grown if c.exclude_gripper else np.zeros_like(grip)
             pc = transform_points(inputs.X_CO[i], corners)
             rect = np.zeros_like(grip)
             if (pc[:, 2] > 1e-3).all():
@@ -185,11 +193,12 @@ class NeuralBackend:
             obj_idx.append(base + np.flatnonzero(obj & ~excl))
             if c.alpha_transparent:
                 bg_idx.append(base + np.flatnonzero(rect & ~obj & ~excl))
-            core = ndimage.binary_erosion(grip, iterations=c.gripper_dilate_px + 1)
-            grip_idx.append(base + np.flatnonzero(core & rect))
+            vis_idx.append(base + np.flatnonzero(rect))
             alpha.append(obj)
+            gripd.append(grown)
         return {
-            "grip": np.concatenate(grip_idx),
+            "vis": np.concatenate(vis_idx),
+            "gripper": np.stack(gripd),
             "obj": np.concatenate(obj_idx),
             "bg": np.concatenate(bg_idx) if bg_idx else np.zeros(0, np.int64),
             "alpha": np.stack(alpha),
@@ -212,7 +221,7 @@ class NeuralBackend:
         if c.threads > 0:
             torch.set_num_threads(c.threads)
         gen = torch.Generator(device=device).manual_seed(c.seed)
-        idx = sorted(set(np.linspace(0, n - 1, min(n, c.max_frames)).round().astype(int).tolist()))
+        idx = training_frames(n, c.max_frames)
         lo, hi = object_box(inputs, idx, c.margin_m, c.margin_fraction)
         fine = grid_shape(hi - lo, c.resolution)
         vox = float((hi - lo).max()) / (c.resolution - 1)
@@ -358,12 +367,14 @@ class NeuralBackend:
                 grip |= inputs.gripper_volumes_O[i](pts)
             carved = int(grip.sum())
             dens.reshape(-1)[grip] = 0.0
-        shadowed = 0
-        if c.close_gripper_shadow and len(pools["grip"]):
-            hidden = hidden_by_gripper(field, pools, cams, c)
+        unseen = 0
+        if c.fill_unseen:
+            hidden = unseen_voxels(field, pools, cams, c)
             if c.carve_gripper_volume and inputs.gripper_volumes_O:
                 hidden &= ~grip.reshape(shape)
-            shadowed = int((hidden & (dens <= c.mesh_level)).sum())
+            t_lo, t_hi = object_box(inputs, idx, c.unseen_margin_m, 0.0, pct=0.05)
+            hidden &= ((pts >= t_lo) & (pts <= t_hi)).all(1).reshape(shape)
+            unseen = int((hidden & (dens <= c.mesh_level)).sum())
             dens[hidden] = np.maximum(dens[hidden], 2.0 * c.mesh_level)
         occ = dens > c.mesh_level
         filled = 0
@@ -392,6 +403,6 @@ class NeuralBackend:
                 "occupied_voxels": int(occ.sum()),
                 "gripper_voxels_emptied": carved,
                 "cavity_voxels_filled": filled,
-                "gripper_shadow_voxels_closed": shadowed,
+                "unseen_voxels_filled": unseen,
             },
         )

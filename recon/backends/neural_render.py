@@ -190,22 +190,20 @@ def render_image(
 
 
 def sample_voxels(
-    field: GridField, rays: Rays, step_m: float, t_min: torch.Tensor | None = None, level: float = 1.0
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Every sample of ``rays`` inside the box (beyond ``t_min`` when given), without gradients:
-    the flat index of its nearest grid point, the transmittance reaching it, and whether the
-    ray meets density above ``level`` at or after it."""
+    field: GridField, rays: Rays, step_m: float, t_max: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every sample of ``rays`` inside the box (before ``t_max`` when given), without gradients:
+    the flat index of its nearest grid point and the transmittance reaching it."""
     with torch.no_grad():
         t_near, t_far = ray_box(rays, field.lo, field.hi)
-        if t_min is not None:
-            t_near = torch.maximum(t_near, t_min)
+        if t_max is not None:
+            t_far = torch.minimum(t_far, t_max)
         dt = step_m / rays.direction.norm(dim=-1)
         length = (t_far - t_near).clamp(min=0)
         dev = rays.origin.device
         n_max = int(torch.ceil((length / dt).max()).item()) if len(length) else 0
         if n_max == 0:
-            z = torch.zeros(0, device=dev)
-            return torch.zeros(0, dtype=torch.long, device=dev), z, z.bool()
+            return torch.zeros(0, dtype=torch.long, device=dev), torch.zeros(0, device=dev)
         k = torch.arange(n_max, device=dev, dtype=torch.float32)
         t = t_near[:, None] + (k[None] + 0.5) * dt[:, None]
         valid = t < t_far[:, None]
@@ -214,9 +212,8 @@ def sample_voxels(
         sig[valid] = field.query_density(p[valid])
         tau = sig * (step_m / field.unit_m)
         T = torch.exp(-(torch.cumsum(tau, dim=1) - tau))
-        later = torch.flip(torch.cummax(torch.flip((sig > level).int(), [1]), 1).values, [1]).bool()
         n = torch.tensor(field.shape, device=dev)
         ijk = torch.round((p[valid] - field.lo) / (field.hi - field.lo) * (n - 1)).long()
         ijk = torch.minimum(ijk.clamp(min=0), n - 1)
         flat = (ijk[:, 0] * n[1] + ijk[:, 1]) * n[2] + ijk[:, 2]
-        return flat, T[valid], later[valid]
+        return flat, T[valid]

@@ -1,13 +1,13 @@
-"""What the frames of a neural-backend scan see: the object's box, the space hidden behind
-the gripper, and which surface vertices some frame observed.
+"""What the frames of a neural-backend scan see: the object's box, the space no ray sees,
+and which surface vertices some frame observed.
 
 - :func:`object_box`: the box in O the field covers: the masked depth points (off the
-  gripper) of the used frames, largest cluster, 0.2-99.8 percentiles, plus a margin.
-- :func:`hidden_by_gripper`: grid points that lie behind the gripper in some frame (along
-  the gripper mask's core pixels, from their measured depth up to where the ray meets the
-  trained density) and that no training ray reaches with transmittance above
-  ``seen_transmittance`` — the space a single grasp never shows, which
-  ``NeuralConfig.close_gripper_shadow`` counts as inside (as the TSDF path counts unseen space).
+  gripper) of the used frames, largest cluster, 0.2-99.8 percentiles, plus a margin (and,
+  tighter, the box unseen space is filled in).
+- :func:`unseen_voxels`: grid points that no camera ray (of the pixels whose ray crosses the
+  box) reaches with transmittance above ``seen_transmittance`` through the trained field — the
+  inside, the face the object stood on, the space under the fingers — which
+  ``NeuralConfig.fill_unseen`` counts as inside (as the TSDF path counts unseen space).
 - :func:`observed_vertices`: vertices that project into some frame's object mask, off the
   gripper, where the measured depth agrees (the same flags the TSDF backend returns).
 """
@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from recon.backends import FusionInput
 from recon.backends.tsdf import object_points_O
@@ -30,23 +31,26 @@ F64 = NDArray[np.float64]
 
 
 def object_box(
-    inputs: FusionInput, idx: list[int], margin_m: float, margin_fraction: float
+    inputs: FusionInput, idx: list[int], margin_m: float, margin_fraction: float, pct: float = 0.2
 ) -> tuple[F64, F64]:
-    """Corners ``(lo, hi)`` in O of the box around the object points seen by frames ``idx``,
-    grown by ``max(margin_m, margin_fraction * longest side)``."""
+    """Corners ``(lo, hi)`` in O of the box around the object points seen by frames ``idx``
+    (``pct`` to ``100 - pct`` percentiles), grown by ``max(margin_m, margin_fraction * longest side)``."""
     P = object_points_O(inputs, idx, "neural", exclude_gripper=True)
-    lo, hi = np.percentile(P, 0.2, axis=0), np.percentile(P, 99.8, axis=0)
+    lo, hi = np.percentile(P, pct, axis=0), np.percentile(P, 100 - pct, axis=0)
     margin = max(margin_m, margin_fraction * float((hi - lo).max()))
     return lo - margin, hi + margin
 
 
-def hidden_by_gripper(
+def unseen_voxels(
     field: Any, pools: dict[str, Any], cams: tuple[Any, ...], c: NeuralConfig, chunk: int = 16384
 ) -> NDArray[np.bool_]:
-    """Grid points (Nx, Ny, Nz) behind the gripper in some frame that no training ray sees.
+    """Grid points (Nx, Ny, Nz) that no camera ray reaches with transmittance ``c.seen_transmittance``.
 
-    ``pools``: the backend's flat pixel indices (``obj``, ``bg``: training pixels; ``grip``:
-    gripper core pixels); ``cams``: ``(K, X_OC, H, W, depth)`` as torch tensors.
+    The rays: up to ``c.visibility_rays`` of the pixels whose ray crosses the box (``pools["vis"]``,
+    flat indices, evenly drawn), through the trained field; a ray of a grown gripper-mask pixel
+    (``pools["gripper"]``) ends at its measured depth (the gripper is opaque, its own volume is
+    carved from the field). ``cams``: ``(K, X_OC, H, W, depth)`` as torch tensors. Unseen specks
+    narrower than 3 voxels (gaps between the drawn rays) are dropped by a morphological opening.
     """
     import torch
 
@@ -57,24 +61,18 @@ def hidden_by_gripper(
     N = int(np.prod(field.shape))
     step = c.step_ratio * field.spacing
     seen = torch.zeros(N, device=dev)
-    used = np.concatenate([pools["obj"], pools["bg"]])
-    used = used[np.linspace(0, len(used) - 1, min(len(used), c.visibility_rays)).astype(np.int64)]
-    shadow = torch.zeros(N, dtype=torch.bool, device=dev)
-    grip = pools["grip"][:: max(len(pools["grip"]) // c.visibility_rays, 1)]
-    for s in range(0, len(used), chunk):
-        pick = torch.as_tensor(used[s : s + chunk], device=dev)
-        f, pix = pick // (H * W), pick % (H * W)
-        flat, T, _ = sample_voxels(field, pixel_rays(K, X_OC, f, pix % W, pix // W), step)
-        seen.scatter_reduce_(0, flat, T, reduce="amax")
-    for s in range(0, len(grip), chunk):
-        pick = torch.as_tensor(grip[s : s + chunk], device=dev)
+    vis = pools["vis"]
+    vis = vis[np.linspace(0, len(vis) - 1, min(len(vis), c.visibility_rays)).astype(np.int64)]
+    gripper = torch.as_tensor(pools["gripper"], device=dev).reshape(-1)
+    for s in range(0, len(vis), chunk):
+        pick = torch.as_tensor(vis[s : s + chunk], device=dev)
         d = depth[pick]
-        pick = pick[d > 0]
+        t_max = torch.where(gripper[pick] & (d > 0), d, torch.full_like(d, torch.inf))
         f, pix = pick // (H * W), pick % (H * W)
-        rays = pixel_rays(K, X_OC, f, pix % W, pix // W)
-        flat, _, later = sample_voxels(field, rays, step, d[d > 0], c.mesh_level)
-        shadow[flat[later]] = True
-    return (shadow & (seen < c.seen_transmittance)).reshape(field.shape).cpu().numpy()
+        flat, T = sample_voxels(field, pixel_rays(K, X_OC, f, pix % W, pix // W), step, t_max)
+        seen.scatter_reduce_(0, flat, T, reduce="amax")
+    hidden = (seen < c.seen_transmittance).reshape(field.shape).cpu().numpy()
+    return np.asarray(ndimage.binary_opening(hidden, iterations=1), bool)
 
 
 def observed_vertices(
