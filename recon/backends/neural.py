@@ -23,7 +23,8 @@ Training: Adam on the grids, coarse to fine, total variation on the density, ray
 inside the object's box (from the masked depth points in O) and only in cells the
 occupancy grid keeps. The surface is the ``mesh_level`` iso-surface of the density
 (marching cubes, padded with empty space, so it is closed), with the gripper's own
-volume emptied and enclosed cavities filled. Runs on CUDA when available, with no change.
+volume emptied, space no camera ray sees counted as inside (as the TSDF path does) and
+enclosed cavities filled. Runs on CUDA when available, with no change.
 """
 
 from __future__ import annotations
@@ -112,19 +113,16 @@ class NeuralConfig:
     fill_cavities: bool = True
     """Fill enclosed empty cavities of the occupancy before extracting the surface."""
     fill_unseen: bool = True
-    """Count box space that no camera ray sees (transmittance < ``seen_transmittance`` from the
-    trained field, for every pixel whose ray crosses the box; rays of gripper-mask pixels end at
-    their measured depth, the gripper being opaque) as inside, as the TSDF path counts unseen
-    space: it closes the face the object stood on and the patches under the fingers, which the
-    field alone leaves open (nothing trains there)."""
+    """Count space no camera ray sees (:func:`~recon.backends.neural_visibility.unseen_voxels`) as
+    inside, as the TSDF path does: it closes the face the object stood on and the patches under
+    the fingers, which nothing trains."""
     unseen_margin_m: float = 0.0015
     """Unseen space is filled only within this margin of the observed points' box (0.05-99.95
-    percentiles), as the TSDF grid's faces close what was never seen beyond them (the face
-    the object stood on closes flat at the lowest observed points)."""
+    percentiles), as the TSDF grid's faces close what was never seen beyond them."""
     seen_transmittance: float = 0.5
     """A voxel counts as seen when some ray reaches it with this transmittance."""
     visibility_rays: int = 1_000_000
-    """Rays (evenly drawn from the box-crossing pixels) rendered after training to find the seen voxels."""
+    """Rays rendered after training to find the seen voxels (evenly drawn)."""
     max_train_s: float = 0.0
     """Stop training after this many wall-clock seconds (the iterations done so far are kept);
     0: no cap, ``iterations`` alone sets the budget, so results do not depend on the load."""
