@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from recon.dataset import read_initial_observation
+from recon.pose_refine import RefineConfig, interpolate_corrections, refine_keyframes
 from robot.errors import DatasetError
 from robot.transforms import invert, pose_error, transform_points
 
@@ -141,6 +142,9 @@ class TrackerConfig:
     about its axis at inlier fraction 0.35)."""
     initial_shifts_m: tuple[float, ...] = (-0.02, -0.01, 0.01, 0.02)
     """Further ICP starts for the initial alignment: shifts (m) along the closing axis."""
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    """With kinematics: every keyframe refined against a model of all keyframes, anchored to its
+    prior and median-smoothed over time (:mod:`recon.pose_refine`), instead of frame-to-model ICP."""
     initial_max_m: float = 0.08
     """Largest correction (m) accepted from the initial observation (a larger one is a failure):
     a bowl held by its rim swings 30 degrees and 50 mm about the fingers when lifted."""
@@ -665,6 +669,9 @@ class Tracker:
             if C0 is not None:
                 # O becomes the initial observation's frame: X_GO_g = X_GO_est_g corr_g C0 for every grasp
                 corr = {g: corr.get(g, np.eye(4)) @ C0 for g in offs}
+        if kin and c.icp and c.refine.enabled:
+            out, method, fitness = _track_refined(dataset, masks, offs, corr, c, report)
+            return self._finish(dataset, masks, out, method, slips, fitness, align_info, init_info, report)
         radius, streak = 0.05, 0
         model_cache: tuple[F64, F64, Any, float] | None = None
         stride = max(1, int(np.ceil(n / c.max_icp_frames))) if kin else 1
@@ -789,9 +796,63 @@ class Tracker:
         del radius
         if kin and c.smooth_keyframes > 1:
             out = _smooth_corrections(dataset, offs, out, priors, method, slips, c.smooth_keyframes)
-        if kin and c.initial_observation and c.initial_after_tracking:
+        return self._finish(dataset, masks, out, method, slips, fitness, align_info, init_info, report)
+
+    def _finish(
+        self,
+        dataset: Any,
+        masks: Sequence[NDArray[np.uint8]],
+        out: list[F64],
+        method: list[str],
+        slips: list[int],
+        fitness: list[float],
+        align_info: dict[int, dict[str, Any]],
+        init_info: dict[str, Any],
+        report: Progress,
+    ) -> TrackResult:
+        """Register the tracked model to the initial observation where asked (one correction for all)."""
+        c = self.config
+        if has_kinematics(dataset) and c.initial_observation and c.initial_after_tracking:
             report(1.0, "registering the tracked model to the initial observation")
             C0, init_info = align_to_initial(dataset, masks, c, poses=out)
             if C0 is not None:
                 out = [X @ C0 for X in out]  # O becomes the initial observation's frame
         return TrackResult(out, method, slips, fitness, align_info, init_info)
+
+
+def _track_refined(
+    dataset: Any,
+    masks: Sequence[NDArray[np.uint8]],
+    offs: dict[int, F64],
+    corr: dict[int, F64],
+    c: TrackerConfig,
+    report: Progress,
+) -> tuple[list[F64], list[str], list[float]]:
+    """Kinematic priors of every frame refined by :func:`recon.pose_refine.refine_keyframes` on
+    ``max_icp_frames`` evenly spaced keyframes (the frames between interpolated)."""
+    n = len(dataset)
+    X_CW = invert(dataset.X_WC)
+    grasp = [r.grasp_index if r.grasp_index in offs else min(offs) for r in dataset.records]
+    priors = [X_CW @ r.X_WG_array @ offs[g] @ corr.get(g, np.eye(4)) for r, g in zip(dataset.records, grasp)]
+    stride = max(1, int(np.ceil(n / c.max_icp_frames)))
+    keys, pts = [], []
+    for i in range(0, n, stride):
+        if not np.any(dataset.depth(i) > 0):
+            raise DatasetError(f"{dataset.root / 'depth'}: frame {i} has no valid depth (all zero)")
+        p_C, _ = _masked_points(dataset, masks, i)
+        if len(p_C) >= 50:
+            keys.append(i)
+            pts.append(np.asarray(_cloud(p_C, None, c.voxel_m, None).points))
+        report(0.5 * (i + 1) / n, f"reading keyframe {i + 1}/{n}")
+    if len(keys) < 2:
+        return priors, ["prior"] * n, [0.0] * n
+    report(0.5, "refining the keyframes against a model of all of them")
+    X_k, fit_k, _ = refine_keyframes([priors[i] for i in keys], pts, [grasp[i] for i in keys], c.refine)
+    D_k = [invert(priors[i]) @ X for i, X in zip(keys, X_k, strict=True)]
+    D = interpolate_corrections(n, keys, D_k, grasp)
+    out = [P @ Di for P, Di in zip(priors, D, strict=True)]
+    method, fitness = ["keyframe"] * n, [0.0] * n
+    for i, f in zip(keys, fit_k, strict=True):
+        method[i] = "icp" if f >= c.refine.min_fitness else "rejected"
+        fitness[i] = f
+    return out, method, fitness
