@@ -203,3 +203,21 @@ def interpolate_corrections(
             D[:3, 3] = t
             out[int(f)] = D
     return out
+
+
+def polish(
+    src: F64, tgt: F64, tgt_normals: F64, T0: F64, cfg: RefineConfig, distances_m: Sequence[float]
+) -> tuple[F64, float]:
+    """Robust point-to-plane refinement of a registration ``p_tgt = T p_src`` from ``T0``: Tukey
+    weights at each of ``distances_m`` (coarse to fine) and the anchor of ``cfg`` toward ``T0`` (a
+    symmetric object's free turn stays where ``T0`` put it). Returns ``T`` and the inlier fraction
+    at the last distance. Open3D's coloured ICP had left the YCB bowl tilted 1.6 degrees off the
+    initial observation where this minimum, started from the truth, lies within 0.2 degrees."""
+    tree = cKDTree(tgt)
+    P = transform_points(T0, src)
+    c = P.mean(axis=0)
+    xi, fit = np.zeros(6), 0.0
+    for d in distances_m:
+        for _ in range(4):
+            xi, fit = _register(P, xi, c, tgt, tgt_normals, tree, d, cfg)
+    return _from_xi(xi, c) @ T0, fit

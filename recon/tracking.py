@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from recon.dataset import read_initial_observation
-from recon.pose_refine import RefineConfig, interpolate_corrections, refine_keyframes
+from recon.pose_refine import RefineConfig, interpolate_corrections, polish, refine_keyframes
 from robot.errors import DatasetError
 from robot.transforms import invert, pose_error, transform_points
 
@@ -145,6 +145,9 @@ class TrackerConfig:
     refine: RefineConfig = field(default_factory=RefineConfig)
     """With kinematics: every keyframe refined against a model of all keyframes, anchored to its
     prior and median-smoothed over time (:mod:`recon.pose_refine`), instead of frame-to-model ICP."""
+    initial_polish_m: tuple[float, ...] = (0.004, 0.003, 0.002)
+    """After the initial alignment, a robust (Tukey) point-to-plane refinement at these distances
+    (m; empty: none), kept unless its inlier fraction drops by more than 0.01."""
     initial_max_m: float = 0.08
     """Largest correction (m) accepted from the initial observation (a larger one is a failure):
     a bowl held by its rim swings 30 degrees and 50 mm about the fingers when lifted."""
@@ -308,9 +311,9 @@ def register_partial(
     v = config.align_voxel_m
     est = reg.TransformationEstimationPointToPlane()
 
-    def refine(T0: F64) -> F64:
+    def refine(T0: F64, d0: float | None = None) -> F64:
         T = T0
-        d = config.align_max_m
+        d = config.align_max_m if d0 is None else d0
         while True:
             res = reg.registration_icp(src, tgt, d, T, est, reg.ICPConvergenceCriteria(max_iteration=30))
             T = np.asarray(res.transformation)
@@ -337,10 +340,14 @@ def register_partial(
     T_icp = refine(np.eye(4))
     best, how, fit = T_icp, "icp", score(T_icp)
     for T0 in starts:  # further starts of the same ICP (e.g. shifted along the closing axis)
-        T_s = refine(np.asarray(T0))
-        fit_s = score(T_s)
-        if fit_s > fit + config.align_global_margin:
-            best, how, fit = T_s, "icp_shifted", fit_s
+        # coarse-to-fine and fine only: from a start that already fits (an L-block pushed 19.7 mm
+        # along the closing axis, 0.82 of its points on the target at the -20 mm start) the 30 mm
+        # first level pulled it into a turn by 88 degrees
+        for d0 in (None, 4 * v):
+            T_s = refine(np.asarray(T0), d0)
+            fit_s = score(T_s)
+            if fit_s > fit + config.align_global_margin:
+                best, how, fit = T_s, "icp_shifted", fit_s
     if fit < config.align_global_below:
         try:
             o3d.utility.random.seed(0)
@@ -376,16 +383,20 @@ def register_partial(
     use_col = coloured and (
         config.align_colored or _ambiguity(tp, np.asarray(tgt.normals)) < config.ambiguity_ratio
     )
+    res: Any = None
     if use_col:
-        res = reg.registration_colored_icp(
-            fsrc,
-            ftgt,
-            1.5 * fv,
-            best,
-            reg.TransformationEstimationForColoredICP(),
-            reg.ICPConvergenceCriteria(max_iteration=30),
-        )
-    else:
+        try:
+            res = reg.registration_colored_icp(
+                fsrc,
+                ftgt,
+                1.5 * fv,
+                best,
+                reg.TransformationEstimationForColoredICP(),
+                reg.ICPConvergenceCriteria(max_iteration=30),
+            )
+        except RuntimeError:  # no correspondences at 1.5 fine voxels
+            use_col = False
+    if res is None:
         res = reg.registration_icp(
             fsrc, ftgt, 1.5 * fv, best, est, reg.ICPConvergenceCriteria(max_iteration=30)
         )
@@ -552,6 +563,23 @@ def align_to_initial(
         (_cloud(P, Cc, fv, 3 * fv), _cloud(Q, Qc, fv, 3 * fv)),
         starts,
     )
+    if config.initial_polish_m:
+        # robust point-to-plane from the winner, kept unless it fits clearly worse
+        fs, ft = _cloud(P, Cc, fv, None), _cloud(Q, Qc, fv, 3 * fv)
+        tp = np.asarray(ft.points)
+        T_p, _ = polish(
+            np.asarray(fs.points), tp, np.asarray(ft.normals), T, config.refine, config.initial_polish_m
+        )
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(tp)
+        sp = np.asarray(fs.points)
+        before, after = (
+            float(np.isfinite(tree.query(transform_points(X, sp), distance_upper_bound=1.5 * fv)[0]).mean())
+            for X in (T, T_p)
+        )
+        if after >= before - 0.01:
+            T, how = T_p, how + "+polish"
     dt, da = pose_error(T, np.eye(4))
     info: dict[str, Any] = {
         "grasp": g,
@@ -833,7 +861,10 @@ def _track_refined(
     n = len(dataset)
     X_CW = invert(dataset.X_WC)
     grasp = [r.grasp_index if r.grasp_index in offs else min(offs) for r in dataset.records]
-    priors = [X_CW @ r.X_WG_array @ offs[g] @ corr.get(g, np.eye(4)) for r, g in zip(dataset.records, grasp)]
+    priors = [
+        X_CW @ r.X_WG_array @ offs[g] @ corr.get(g, np.eye(4))
+        for r, g in zip(dataset.records, grasp, strict=True)
+    ]
     stride = max(1, int(np.ceil(n / c.max_icp_frames)))
     keys, pts = [], []
     for i in range(0, n, stride):
