@@ -110,8 +110,7 @@ def _register(
         A = Jw.T @ J + info
         b = -Jw.T @ r - info @ xi
         step = np.linalg.solve(A, b)
-        # compose the small step (about c) with the current correction
-        xi = _xi(_from_xi(step, c) @ _from_xi(xi, c), c)
+        xi = xi + step  # first order: the corrections are small (mm, a degree or two)
         if np.linalg.norm(step[:3]) < 1e-6 and np.linalg.norm(step[3:]) < 1e-6:
             break
     return xi, fit
@@ -215,9 +214,10 @@ def polish(
     initial observation where this minimum, started from the truth, lies within 0.2 degrees."""
     tree = cKDTree(tgt)
     P = transform_points(T0, src)
+    P = P[:: max(1, len(P) // (3 * cfg.max_points))]
     c = P.mean(axis=0)
     xi, fit = np.zeros(6), 0.0
     for d in distances_m:
-        for _ in range(4):
+        for _ in range(2):
             xi, fit = _register(P, xi, c, tgt, tgt_normals, tree, d, cfg)
     return _from_xi(xi, c) @ T0, fit

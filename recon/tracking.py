@@ -342,8 +342,8 @@ def register_partial(
     for T0 in starts:  # further starts of the same ICP (e.g. shifted along the closing axis)
         # coarse-to-fine and fine only: from a start that already fits (an L-block pushed 19.7 mm
         # along the closing axis, 0.82 of its points on the target at the -20 mm start) the 30 mm
-        # first level pulled it into a turn by 88 degrees
-        for d0 in (None, 4 * v):
+        # first level pulled it into a turn by 88 degrees; only where the start fits better than the best
+        for d0 in (None, 4 * v) if score(np.asarray(T0)) > fit else (None,):
             T_s = refine(np.asarray(T0), d0)
             fit_s = score(T_s)
             if fit_s > fit + config.align_global_margin:
