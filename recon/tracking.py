@@ -1,12 +1,19 @@
 """Object pose per frame (``X_CO``) from the kinematic prior, refined by ICP against the model so far.
 
 The prior of frame i is ``X_CO = X_WC^-1 X_WG_i X_GO`` with ``X_GO`` the grasp offset of
-the frame's grasp (meta.json ``grasps[k]["X_GO_estimate"]``). Each frame's masked points
-are registered to the model built from the frames before it (point-to-plane ICP; coloured
-ICP where the geometry leaves a direction unconstrained, e.g. a can turning about its
-axis). The offset follows the refined poses (slow creep); a jump above the slip
-thresholds is reported as a slip and the offset re-estimated from the refined pose.
-Without kinematics (an imported scan) the prior is the previous frame's pose.
+the frame's grasp (meta.json ``grasps[k]["X_GO_estimate"]``). With kinematics (default,
+``TrackerConfig.refine``) evenly spaced keyframes are refined together against one model of
+all of them, anchored to their priors and median-smoothed over time, and the frames between
+interpolated (:mod:`recon.pose_refine`): the object's pose in the hand changes slowly (a
+rim-held bowl swings, a mug slides) or in steps (slips), and a median keeps steps.
+With ``refine.enabled`` off, or without kinematics (an imported scan; the prior is then the
+previous frame's pose), each frame's masked points are registered to the model built from the
+frames before it (point-to-plane ICP; coloured ICP where the geometry leaves a direction
+unconstrained, e.g. a can turning about its axis); with kinematics the offset then follows
+the refined poses and a jump above the slip thresholds is reported as a slip. That
+frame-to-model path drifted on the sim scans (it registers each frame to a model holding the
+errors of the frames before it): generated bowl 3.25 mm, mug 1.47 mm with the constant offset
+removed, where the prior alone was 0.29 / 0.94 mm and the keyframe refinement gives 0.20 / 0.23.
 
 With several grasps (the loop's scans), each grasp's ``X_GO`` estimate comes from its own
 registration of the re-placed object and they disagree by millimetres and degrees; before
