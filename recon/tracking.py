@@ -1,12 +1,19 @@
 """Object pose per frame (``X_CO``) from the kinematic prior, refined by ICP against the model so far.
 
 The prior of frame i is ``X_CO = X_WC^-1 X_WG_i X_GO`` with ``X_GO`` the grasp offset of
-the frame's grasp (meta.json ``grasps[k]["X_GO_estimate"]``). Each frame's masked points
-are registered to the model built from the frames before it (point-to-plane ICP; coloured
-ICP where the geometry leaves a direction unconstrained, e.g. a can turning about its
-axis). The offset follows the refined poses (slow creep); a jump above the slip
-thresholds is reported as a slip and the offset re-estimated from the refined pose.
-Without kinematics (an imported scan) the prior is the previous frame's pose.
+the frame's grasp (meta.json ``grasps[k]["X_GO_estimate"]``). With kinematics (default,
+``TrackerConfig.refine``) evenly spaced keyframes are refined together against one model of
+all of them, anchored to their priors and median-smoothed over time, and the frames between
+interpolated (:mod:`recon.pose_refine`): the object's pose in the hand changes slowly (a
+rim-held bowl swings, a mug slides) or in steps (slips), and a median keeps steps.
+With ``refine.enabled`` off, or without kinematics (an imported scan; the prior is then the
+previous frame's pose), each frame's masked points are registered to the model built from the
+frames before it (point-to-plane ICP; coloured ICP where the geometry leaves a direction
+unconstrained, e.g. a can turning about its axis); with kinematics the offset then follows
+the refined poses and a jump above the slip thresholds is reported as a slip. That
+frame-to-model path drifted on the sim scans (it registers each frame to a model holding the
+errors of the frames before it): generated bowl 3.25 mm, mug 1.47 mm with the constant offset
+removed, where the prior alone was 0.29 / 0.94 mm and the keyframe refinement gives 0.20 / 0.23.
 
 With several grasps (the loop's scans), each grasp's ``X_GO`` estimate comes from its own
 registration of the re-placed object and they disagree by millimetres and degrees; before
@@ -34,6 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from recon.dataset import read_initial_observation
+from recon.pose_refine import RefineConfig, interpolate_corrections, polish, refine_keyframes
 from robot.errors import DatasetError
 from robot.transforms import invert, pose_error, transform_points
 
@@ -141,6 +149,12 @@ class TrackerConfig:
     about its axis at inlier fraction 0.35)."""
     initial_shifts_m: tuple[float, ...] = (-0.02, -0.01, 0.01, 0.02)
     """Further ICP starts for the initial alignment: shifts (m) along the closing axis."""
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    """With kinematics: every keyframe refined against a model of all keyframes, anchored to its
+    prior and median-smoothed over time (:mod:`recon.pose_refine`), instead of frame-to-model ICP."""
+    initial_polish_m: tuple[float, ...] = (0.004, 0.003, 0.002)
+    """After the initial alignment, a robust (Tukey) point-to-plane refinement at these distances
+    (m; empty: none), kept unless its inlier fraction drops by more than 0.01."""
     initial_max_m: float = 0.08
     """Largest correction (m) accepted from the initial observation (a larger one is a failure):
     a bowl held by its rim swings 30 degrees and 50 mm about the fingers when lifted."""
@@ -304,9 +318,9 @@ def register_partial(
     v = config.align_voxel_m
     est = reg.TransformationEstimationPointToPlane()
 
-    def refine(T0: F64) -> F64:
+    def refine(T0: F64, d0: float | None = None) -> F64:
         T = T0
-        d = config.align_max_m
+        d = config.align_max_m if d0 is None else d0
         while True:
             res = reg.registration_icp(src, tgt, d, T, est, reg.ICPConvergenceCriteria(max_iteration=30))
             T = np.asarray(res.transformation)
@@ -333,10 +347,14 @@ def register_partial(
     T_icp = refine(np.eye(4))
     best, how, fit = T_icp, "icp", score(T_icp)
     for T0 in starts:  # further starts of the same ICP (e.g. shifted along the closing axis)
-        T_s = refine(np.asarray(T0))
-        fit_s = score(T_s)
-        if fit_s > fit + config.align_global_margin:
-            best, how, fit = T_s, "icp_shifted", fit_s
+        # coarse-to-fine and fine only: from a start that already fits (an L-block pushed 19.7 mm
+        # along the closing axis, 0.82 of its points on the target at the -20 mm start) the 30 mm
+        # first level pulled it into a turn by 88 degrees; only where the start fits better than the best
+        for d0 in (None, 4 * v) if score(np.asarray(T0)) > fit else (None,):
+            T_s = refine(np.asarray(T0), d0)
+            fit_s = score(T_s)
+            if fit_s > fit + config.align_global_margin:
+                best, how, fit = T_s, "icp_shifted", fit_s
     if fit < config.align_global_below:
         try:
             o3d.utility.random.seed(0)
@@ -372,16 +390,20 @@ def register_partial(
     use_col = coloured and (
         config.align_colored or _ambiguity(tp, np.asarray(tgt.normals)) < config.ambiguity_ratio
     )
+    res: Any = None
     if use_col:
-        res = reg.registration_colored_icp(
-            fsrc,
-            ftgt,
-            1.5 * fv,
-            best,
-            reg.TransformationEstimationForColoredICP(),
-            reg.ICPConvergenceCriteria(max_iteration=30),
-        )
-    else:
+        try:
+            res = reg.registration_colored_icp(
+                fsrc,
+                ftgt,
+                1.5 * fv,
+                best,
+                reg.TransformationEstimationForColoredICP(),
+                reg.ICPConvergenceCriteria(max_iteration=30),
+            )
+        except RuntimeError:  # no correspondences at 1.5 fine voxels
+            use_col = False
+    if res is None:
         res = reg.registration_icp(
             fsrc, ftgt, 1.5 * fv, best, est, reg.ICPConvergenceCriteria(max_iteration=30)
         )
@@ -548,6 +570,23 @@ def align_to_initial(
         (_cloud(P, Cc, fv, 3 * fv), _cloud(Q, Qc, fv, 3 * fv)),
         starts,
     )
+    if config.initial_polish_m:
+        # robust point-to-plane from the winner, kept unless it fits clearly worse
+        fs, ft = _cloud(P, Cc, fv, None), _cloud(Q, Qc, fv, 3 * fv)
+        tp = np.asarray(ft.points)
+        T_p, _ = polish(
+            np.asarray(fs.points), tp, np.asarray(ft.normals), T, config.refine, config.initial_polish_m
+        )
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(tp)
+        sp = np.asarray(fs.points)
+        before, after = (
+            float(np.isfinite(tree.query(transform_points(X, sp), distance_upper_bound=1.5 * fv)[0]).mean())
+            for X in (T, T_p)
+        )
+        if after >= before - 0.01:
+            T, how = T_p, how + "+polish"
     dt, da = pose_error(T, np.eye(4))
     info: dict[str, Any] = {
         "grasp": g,
@@ -665,6 +704,9 @@ class Tracker:
             if C0 is not None:
                 # O becomes the initial observation's frame: X_GO_g = X_GO_est_g corr_g C0 for every grasp
                 corr = {g: corr.get(g, np.eye(4)) @ C0 for g in offs}
+        if kin and c.icp and c.refine.enabled:
+            out, method, fitness = _track_refined(dataset, masks, offs, corr, c, report)
+            return self._finish(dataset, masks, out, method, slips, fitness, align_info, init_info, report)
         radius, streak = 0.05, 0
         model_cache: tuple[F64, F64, Any, float] | None = None
         stride = max(1, int(np.ceil(n / c.max_icp_frames))) if kin else 1
@@ -789,9 +831,66 @@ class Tracker:
         del radius
         if kin and c.smooth_keyframes > 1:
             out = _smooth_corrections(dataset, offs, out, priors, method, slips, c.smooth_keyframes)
-        if kin and c.initial_observation and c.initial_after_tracking:
+        return self._finish(dataset, masks, out, method, slips, fitness, align_info, init_info, report)
+
+    def _finish(
+        self,
+        dataset: Any,
+        masks: Sequence[NDArray[np.uint8]],
+        out: list[F64],
+        method: list[str],
+        slips: list[int],
+        fitness: list[float],
+        align_info: dict[int, dict[str, Any]],
+        init_info: dict[str, Any],
+        report: Progress,
+    ) -> TrackResult:
+        """Register the tracked model to the initial observation where asked (one correction for all)."""
+        c = self.config
+        if has_kinematics(dataset) and c.initial_observation and c.initial_after_tracking:
             report(1.0, "registering the tracked model to the initial observation")
             C0, init_info = align_to_initial(dataset, masks, c, poses=out)
             if C0 is not None:
                 out = [X @ C0 for X in out]  # O becomes the initial observation's frame
         return TrackResult(out, method, slips, fitness, align_info, init_info)
+
+
+def _track_refined(
+    dataset: Any,
+    masks: Sequence[NDArray[np.uint8]],
+    offs: dict[int, F64],
+    corr: dict[int, F64],
+    c: TrackerConfig,
+    report: Progress,
+) -> tuple[list[F64], list[str], list[float]]:
+    """Kinematic priors of every frame refined by :func:`recon.pose_refine.refine_keyframes` on
+    ``max_icp_frames`` evenly spaced keyframes (the frames between interpolated)."""
+    n = len(dataset)
+    X_CW = invert(dataset.X_WC)
+    grasp = [r.grasp_index if r.grasp_index in offs else min(offs) for r in dataset.records]
+    priors = [
+        X_CW @ r.X_WG_array @ offs[g] @ corr.get(g, np.eye(4))
+        for r, g in zip(dataset.records, grasp, strict=True)
+    ]
+    stride = max(1, int(np.ceil(n / c.max_icp_frames)))
+    keys, pts = [], []
+    for i in range(0, n, stride):
+        if not np.any(dataset.depth(i) > 0):
+            raise DatasetError(f"{dataset.root / 'depth'}: frame {i} has no valid depth (all zero)")
+        p_C, _ = _masked_points(dataset, masks, i)
+        if len(p_C) >= 50:
+            keys.append(i)
+            pts.append(np.asarray(_cloud(p_C, None, c.voxel_m, None).points))
+        report(0.5 * (i + 1) / n, f"reading keyframe {i + 1}/{n}")
+    if len(keys) < 2:
+        return priors, ["prior"] * n, [0.0] * n
+    report(0.5, "refining the keyframes against a model of all of them")
+    X_k, fit_k, _ = refine_keyframes([priors[i] for i in keys], pts, [grasp[i] for i in keys], c.refine)
+    D_k = [invert(priors[i]) @ X for i, X in zip(keys, X_k, strict=True)]
+    D = interpolate_corrections(n, keys, D_k, grasp)
+    out = [P @ Di for P, Di in zip(priors, D, strict=True)]
+    method, fitness = ["keyframe"] * n, [0.0] * n
+    for i, f in zip(keys, fit_k, strict=True):
+        method[i] = "icp" if f >= c.refine.min_fitness else "rejected"
+        fitness[i] = f
+    return out, method, fitness
