@@ -136,6 +136,33 @@ class DisplayModel:
             theta_range_rad=theta_range_rad,
         )
 
+    @classmethod
+    def with_approach(
+        cls,
+        X_WC: ArrayLike,
+        K: ArrayLike,
+        image_size: tuple[int, int],
+        display_point_W: ArrayLike,
+        approach_W: ArrayLike,
+        geometry: GripperGeometry = WSG50,
+    ) -> DisplayModel:
+        """The display of a grasp shown with approach ``approach_W`` at ``display_point_W``: the
+        closing axis at theta = 0 is horizontal (``up x approach``, with up = W's z, or W's x when
+        the approach is near vertical)."""
+        a = np.asarray(approach_W, dtype=np.float64)
+        a = a / np.linalg.norm(a)
+        up = np.array([1.0, 0.0, 0.0]) if abs(a[2]) > 0.5 else np.array([0.0, 0.0, 1.0])
+        closing = np.cross(up, a)
+        return cls(
+            np.asarray(X_WC, dtype=np.float64),
+            np.asarray(K, dtype=np.float64),
+            (int(image_size[0]), int(image_size[1])),
+            np.asarray(display_point_W, dtype=np.float64),
+            a,
+            closing / np.linalg.norm(closing),
+            geometry=geometry,
+        )
+
     def thetas(self, n: int) -> F64:
         """n wrist angles spread evenly over the sweep, ends included (rad)."""
         lo, hi = self.theta_range_rad

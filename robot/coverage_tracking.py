@@ -280,18 +280,9 @@ class CoverageTracker:
         self, approach_W: NDArray[np.float64], display_point_W: NDArray[np.float64]
     ) -> DisplayModel:
         """How a grasp with this display approach is shown to the camera."""
-        a = approach_W / np.linalg.norm(approach_W)
-        up = np.array([1.0, 0.0, 0.0]) if abs(a[2]) > 0.5 else np.array([0.0, 0.0, 1.0])
-        closing = np.cross(up, a)
         cam = self.camera
-        return DisplayModel(
-            cam.X_WC,
-            cam.K,
-            (cam.height, cam.width),
-            np.asarray(display_point_W, dtype=np.float64),
-            a,
-            closing / np.linalg.norm(closing),
-            geometry=self.geometry,
+        return DisplayModel.with_approach(
+            cam.X_WC, cam.K, (cam.height, cam.width), display_point_W, approach_W, self.geometry
         )
 
     def predict(

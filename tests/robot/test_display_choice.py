@@ -32,11 +32,7 @@ def _fresh_map() -> ConfidenceMap:
 
 def _display(approach_W: NDArray[np.float64]) -> DisplayModel:
     d = DisplayModel.in_front_of_camera(SCAN_X_WC, K)
-    up = np.array([1.0, 0.0, 0.0]) if abs(approach_W[2]) > 0.5 else np.array([0.0, 0.0, 1.0])
-    closing = np.cross(up, approach_W)
-    return DisplayModel(
-        d.X_WC, d.K, d.image_size, d.display_point_W, approach_W, closing / np.linalg.norm(closing)
-    )
+    return DisplayModel.with_approach(d.X_WC, d.K, d.image_size, d.display_point_W, approach_W)
 
 
 DEFAULT_SIDE = _display(np.array([1.0, 0.0, 0.0]))
