@@ -37,6 +37,7 @@ capturing. Per object:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import tempfile
 from pathlib import Path
@@ -181,9 +182,10 @@ def capture_object(
     ``(capture result, grasp kind, failures)``. A mesh of unknown mass gets
     bench.objects.DEFAULT_DENSITY_KG_M3; the stage observation before the pick is recorded
     (``initial_observation.npz``) unless ``initial`` is false; a grasp that fails (GraspError /
-    PlanningError) is retried with the next of :func:`recon.identification.scripted_grasp_plans`."""
+    PlanningError) is retried with the next of :func:`robot.sim.scripted_grasps.scripted_grasp_plans`,
+    side grasps first for an object whose opening a top grasp's display would not see into
+    (:func:`grasp_plans`)."""
     from bench.objects import DEFAULT_DENSITY_KG_M3
-    from recon.identification import scripted_grasp_plans
     from robot.errors import GraspError, PlanningError
     from robot.sim.scripted_capture import ScriptedCaptureConfig, run_scripted_capture
 
@@ -198,12 +200,38 @@ def capture_object(
         initial_observation=initial,
     )
     failures: list[str] = []
-    for kind, grasp in scripted_grasp_plans():
+    for kind, yaw, grasp in grasp_plans(source, cfg):
         try:
-            return run_scripted_capture(cfg, dataset_dir, overwrite=True, grasp=grasp), kind, failures
+            cfg_k = dataclasses.replace(cfg, stage_yaw_deg=yaw)
+            return run_scripted_capture(cfg_k, dataset_dir, overwrite=True, grasp=grasp), kind, failures
         except (GraspError, PlanningError) as exc:
             failures.append(f"{kind}: {exc}")
     raise GraspError(f"no scripted grasp could scan {label} ({'; '.join(failures)})")
+
+
+def grasp_plans(source: str, cfg: Any) -> list[tuple[str, float, Any]]:
+    """(kind, stage yaw deg, grasp function) the scripted scan of ``source`` tries in turn: the top
+    grasp, then rim grasps (:func:`robot.sim.scripted_grasps.scripted_grasp_plans`); an object whose
+    top is open deeper than the scan camera, looking down at the display point, sees into it during
+    a top grasp's turn (:func:`robot.sim.scripted_grasps.opening_hidden_from_top_display`: the
+    mug) tries the side grasps its mesh allows first (:func:`robot.sim.scripted_grasps.side_grasp_plans`)."""
+    from robot.sim.objects import prepare_object
+    from robot.sim.scene import stage_pose
+    from robot.sim.scripted_grasps import (
+        opening_hidden_from_top_display,
+        scripted_grasp_plans,
+        side_grasp_plans,
+    )
+
+    plans = [(kind, 0.0, fn) for kind, fn in scripted_grasp_plans()]
+    cam = cfg.cell.scene.scan_camera
+    d = np.asarray(cam.target_W, dtype=np.float64) - np.asarray(cam.pos_W, dtype=np.float64)
+    look_down = float(np.arctan2(-d[2], np.linalg.norm(d[:2])))
+    asset = prepare_object(source, mass_kg=cfg.mass_kg, density_kg_m3=cfg.density_kg_m3, seed=cfg.seed)
+    X_WO = stage_pose(cfg.cell.scene, asset)
+    if opening_hidden_from_top_display(asset, X_WO, look_down):
+        plans = side_grasp_plans(asset, X_WO, cfg.cell.scene.gripper) + plans
+    return plans
 
 
 def run_object(

@@ -20,7 +20,6 @@ simulator part (:mod:`recon.identification_sim`) records such samples in MuJoCo.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -313,133 +312,7 @@ class SimIdentification:
     wall_s: float
     """Wall time of pick + excitation + fit (s)."""
     grasp: str = "top"
-    """The grasp that held the object: ``"top"`` (scripted top grasp) or ``"rim_<azimuth deg>"`` (:func:`rim_grasp`)."""
-
-
-# ---------------------------------------------------------------- grasps for the identification
-
-
-def _surface_points_W(asset: Any, X_WO: F64, n: int = 20000) -> F64:
-    """Points (n, 3) spread over the object's surface, in W (fixed seed: the grasp is deterministic)."""
-    import trimesh
-
-    pts, _ = trimesh.sample.sample_surface(asset.mesh, n, seed=0)
-    p = np.vstack([np.asarray(asset.mesh.vertices), np.asarray(pts)])
-    return p @ X_WO[:3, :3].T + X_WO[:3, 3]
-
-
-def _in_G(X_WG: F64, p_W: F64) -> F64:
-    return (p_W - X_WG[:3, 3]) @ X_WG[:3, :3]
-
-
-def closes_on_material(X_WG: F64, p_W: F64, geometry: Any, opening_m: float | None = None) -> bool:
-    """Whether the pads, closing from ``opening_m`` (default fully open) at ``X_WG``, meet any of ``p_W``.
-
-    The pads sweep the box between them (G: x along the fingers, y the closing axis, z across
-    the pads); a grasp whose box holds no object point closes on nothing (a bowl's cavity).
-    """
-    w = geometry.max_opening_m if opening_m is None else float(opening_m)
-    q = _in_G(X_WG, p_W)
-    inside = (
-        (q[:, 0] > 0.0)
-        & (q[:, 0] < geometry.finger_length_m)
-        & (np.abs(q[:, 1]) < w / 2)
-        & (np.abs(q[:, 2]) < geometry.finger_width_m / 2)
-    )
-    return bool(inside.any())
-
-
-def _fingers_clear(X_WG: F64, p_W: F64, geometry: Any, margin_m: float = 0.002) -> bool:
-    """Whether the open fingers and the palm at ``X_WG`` are clear of every object point (the approach)."""
-    q = _in_G(X_WG, p_W)
-    for lo, hi in geometry.collision_boxes():
-        if np.any(np.all((q > lo - margin_m) & (q < hi + margin_m), axis=1)):
-            return False
-    return True
-
-
-def rim_grasp(
-    asset: Any,
-    X_WO: F64,
-    geometry: Any,
-    depth_m: float = 0.02,
-    azimuth_rad: float = 0.0,
-    band_m: float | None = None,
-    gap_m: float = 0.004,
-) -> F64:
-    """``X_WG`` of a top-down grasp whose fingers straddle the object's wall at its rim.
-
-    The rim is found from the mesh (posed by ``X_WO``): along the horizontal direction
-    ``azimuth_rad`` (about W's z, from W's x) from the object's vertical axis (its bounding-box
-    centre), the outermost wall within the pads' band below the top, i.e. the object points
-    there within half a pad width of that direction, outermost cluster (radial gaps over
-    ``gap_m`` split it). The grasp centre sits on the wall's mid-radius, the closing axis is
-    radial and the fingertips reach ``depth_m`` below the top (capped by the finger length and
-    60 % of the height): just enough to hold the wall. Raises :class:`robot.errors.GraspError`
-    when there is no wall there, it is thicker than the stroke allows, or the open fingers
-    would hit the object on the way down.
-    """
-    from robot.errors import GraspError
-    from robot.transforms import make_pose
-
-    p_W = _surface_points_W(asset, X_WO)
-    lo, hi = p_W.min(axis=0), p_W.max(axis=0)
-    depth = min(depth_m, geometry.finger_length_m - 0.01, 0.6 * float(hi[2] - lo[2]))
-    band = depth if band_m is None else band_m
-    c = (lo + hi) / 2
-    u = np.array([np.cos(azimuth_rad), np.sin(azimuth_rad), 0.0])
-    v = np.array([-u[1], u[0], 0.0])
-    d = p_W - c
-    s, t = d @ u, d @ v
-    sel = (p_W[:, 2] > hi[2] - band) & (np.abs(t) < geometry.finger_width_m / 2) & (s > 0)
-    if not sel.any():
-        raise GraspError(f"{asset.name} has no rim at azimuth {np.degrees(azimuth_rad):.0f}°")
-    r = np.sort(s[sel])[::-1]
-    breaks = np.flatnonzero(-np.diff(r) > gap_m)
-    r_out, r_in = float(r[0]), float(r[breaks[0]] if len(breaks) else r[-1])
-    if r_out - r_in > geometry.max_opening_m - 0.02:
-        raise GraspError(
-            f"{asset.name}'s wall is {(r_out - r_in) * 1e3:.0f} mm thick at its rim; the gripper opens "
-            f"{geometry.max_opening_m * 1e3:.0f} mm"
-        )
-    y_axis = u
-    x_axis = np.array([0.0, 0.0, -1.0])
-    R = np.stack([x_axis, y_axis, np.cross(x_axis, y_axis)], axis=1)
-    centre = c + 0.5 * (r_in + r_out) * u
-    X_WG = make_pose(R, np.array([centre[0], centre[1], hi[2] - depth + geometry.finger_length_m]))
-    if not _fingers_clear(X_WG, p_W, geometry):
-        raise GraspError(
-            f"the open fingers would hit {asset.name} at its rim (azimuth {np.degrees(azimuth_rad):.0f}°)"
-        )
-    return X_WG
-
-
-RIM_AZIMUTHS_RAD: tuple[float, ...] = (np.pi, 0.0, np.pi / 2, -np.pi / 2)
-"""Rim grasp directions tried in turn (from the object's axis, about W's z): the robot's side first."""
-
-
-def scripted_grasp_plans(rim_depth_m: float = 0.02) -> list[tuple[str, Any]]:
-    """(kind, grasp function) to try in order: the scripted top grasp unless it would close on
-    nothing, then rim grasps in :data:`RIM_AZIMUTHS_RAD`; each takes ScriptedCapture's arguments."""
-    from robot.errors import GraspError
-    from robot.sim.scripted_capture import top_grasp
-
-    def top(asset: Any, X_WO: F64, cfg: Any, max_opening_m: float, finger_length_m: float) -> F64:
-        X_WG = top_grasp(asset, X_WO, cfg, max_opening_m, finger_length_m)
-        if not closes_on_material(X_WG, _surface_points_W(asset, X_WO), cfg.cell.scene.gripper):
-            raise GraspError(f"the top grasp of {asset.name} would close on nothing")
-        return X_WG
-
-    top.kind = "top"  # type: ignore[attr-defined]
-
-    def rim(azimuth: float) -> Any:
-        def grasp(asset: Any, X_WO: F64, cfg: Any, max_opening_m: float, finger_length_m: float) -> F64:
-            return rim_grasp(asset, X_WO, cfg.cell.scene.gripper, rim_depth_m, azimuth)
-
-        grasp.kind = "rim"  # type: ignore[attr-defined]  # ScriptedCapture.grasp_kind
-        return grasp
-
-    return [("top", top), *[(f"rim_{np.degrees(a):.0f}", rim(a)) for a in RIM_AZIMUTHS_RAD]]
+    """The grasp that held the object: ``"top"`` (scripted top grasp) or ``"rim_<azimuth deg>"`` (:func:`robot.sim.scripted_grasps.rim_grasp`)."""
 
 
 def identify_in_sim(
@@ -456,13 +329,15 @@ def identify_in_sim(
     ``mass_kg``/``density_kg_m3`` set the simulated object's true mass (see prepare_object);
     ``grasp_force_n`` (N, at most the gripper's 80 N) limits slip in the grasp during the excitation.
     The object is picked with the scripted top grasp; when that is impossible (wider than the
-    stroke) or would close on nothing, or the pick fails, with a rim grasp (:func:`rim_grasp`,
-    fingertips ``rim_depth_m`` below the top) in the directions of :data:`RIM_AZIMUTHS_RAD`.
+    stroke) or would close on nothing, or the pick fails, with a rim grasp (:func:`robot.sim.scripted_grasps.rim_grasp`,
+    fingertips ``rim_depth_m`` below the top) in the directions of
+    :data:`robot.sim.scripted_grasps.RIM_AZIMUTHS_RAD`.
     """
     import time
 
     from robot.errors import GraspError, PlanningError
     from robot.sim.scripted_capture import ScriptedCapture, ScriptedCaptureConfig
+    from robot.sim.scripted_grasps import scripted_grasp_plans
 
     t0 = time.perf_counter()
     cfg = excitation or ExcitationConfig()

@@ -3,10 +3,12 @@
 This is the fixed script that predates the autonomous loop: the object is placed on
 the scanning stage by the script itself, so its pose is known by construction (the pose
 it came to rest at: the stage is the script's fixture); it is
-picked with a top grasp across its narrower horizontal side, carried to the display
-pose in front of the scanning camera (gripper pointing down, the object's centre at
-the camera's target), turned 0 -> +165° -> -165° -> 0 about the wrist while frames
-are captured at ``capture_hz`` of sim time, and put back where it was.
+picked with a top grasp across its narrower horizontal side (or another of
+:mod:`robot.sim.scripted_grasps`: at a rim, from the side), carried to the display
+pose in front of the scanning camera (the object's centre at the camera's target; a top
+grasp's gripper pointing down, a side grasp's turned about the vertical so its approach
+lies across the camera's view), turned 0 -> +165° -> -165° -> 0 about the wrist while
+frames are captured at ``capture_hz`` of sim time, and put back where it was.
 
 The frames go into a ScanDataset (:mod:`recon.dataset`) with the robot's knowledge
 per frame (joints, X_WG by kinematics, gripper width) and, apart under
@@ -29,13 +31,14 @@ from recon.preview import contact_sheet
 from robot.arm_planner import ArmPlanner, ArmPlannerConfig
 from robot.cell import JointTrajectory, RGBDFrame
 from robot.collision import HeldObject
-from robot.errors import GraspError
+from robot.errors import GraspError, PlanningError
 from robot.sim.arm import ARM_ACCELERATION_LIMITS, ARM_JOINTS, ARM_VELOCITY_LIMITS
 from robot.sim.cell import SimCell, SimCellConfig
 from robot.sim.ground_truth import object_pose, true_masks
 from robot.sim.object_asset import ObjectAsset
 from robot.sim.objects import prepare_object
 from robot.sim.scene import stage_pose
+from robot.sim.scripted_grasps import top_grasp
 from robot.transforms import invert, make_pose, transform_points
 
 Progress = Callable[[float, str], None]
@@ -64,11 +67,17 @@ class ScriptedCaptureConfig:
     grasp_depth_m: float = 0.045
     """How far the fingertips reach below the object's top (capped by the finger length and object height)."""
     approach_height_m: float = 0.10
-    """Height of the pre-grasp above the grasp, and of the lift."""
+    """Height of the pre-grasp above a top-down grasp, and of the lift."""
+    side_approach_m: float = 0.04
+    """Back-off of the pre-grasp along a horizontal approach (the open fingers straddle the object
+    on the way in; the arm behind them must stay clear of the bins beside the stage)."""
     sweep_speed_rad_s: float = 1.5
     """Peak wrist speed during the display turn."""
     camera: str = "scan"
     """Camera that records the scan."""
+    stage_yaw_deg: float = 0.0
+    """Turn (deg, about the vertical) of the object as the script places it upright on the stage
+    (a mug's handle out of a side grasp's way)."""
     seed: int = 0
     """Seed of the depth noise and of a demo object's texture."""
     cell: SimCellConfig = field(default_factory=SimCellConfig)
@@ -101,32 +110,6 @@ class CaptureResult:
     """Sim seconds per phase."""
 
 
-def top_grasp(
-    asset: ObjectAsset,
-    X_WO: NDArray[np.float64],
-    cfg: ScriptedCaptureConfig,
-    max_opening_m: float,
-    finger_length_m: float,
-) -> NDArray[np.float64]:
-    """``X_WG`` of a top-down grasp closing across the object's narrower horizontal side."""
-    p_W = transform_points(X_WO, np.asarray(asset.mesh.vertices))
-    lo, hi = p_W.min(axis=0), p_W.max(axis=0)
-    ext = hi - lo
-    close_along_x = ext[0] <= ext[1]
-    width = ext[0] if close_along_x else ext[1]
-    if width > max_opening_m - 0.01:
-        raise GraspError(
-            f"{asset.name} is {width * 1e3:.0f} mm across its narrower side; the gripper opens {max_opening_m * 1e3:.0f} mm"
-        )
-    depth = min(cfg.grasp_depth_m, finger_length_m - 0.01, 0.6 * ext[2])
-    y_axis = np.array([1.0, 0.0, 0.0]) if close_along_x else np.array([0.0, 1.0, 0.0])
-    x_axis = np.array([0.0, 0.0, -1.0])
-    R = np.stack([x_axis, y_axis, np.cross(x_axis, y_axis)], axis=1)
-    centre = (lo + hi) / 2
-    p = np.array([centre[0], centre[1], hi[2] - depth + finger_length_m])
-    return make_pose(R, p)
-
-
 class ScriptedCapture:
     """The scripted scan in steps (:meth:`pick`, :meth:`to_display`, :meth:`display`, :meth:`place`).
 
@@ -147,7 +130,9 @@ class ScriptedCapture:
         cell_cfg.seed = cfg.seed
         if cfg.camera in cell_cfg.depth_noise:
             cell_cfg.depth_noise[cfg.camera].enabled = cfg.depth_noise
-        self.X_WO_placed = stage_pose(cell_cfg.scene, self.asset)
+        yaw = np.deg2rad(cfg.stage_yaw_deg)
+        R_yaw = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+        self.X_WO_placed = stage_pose(cell_cfg.scene, self.asset, R_WO=R_yaw)
         self.geometry = cell_cfg.scene.gripper
         self.cell = SimCell(cell_cfg, objects=[(self.asset, self.X_WO_placed)])
         self.cell.settle(0.3)
@@ -163,8 +148,13 @@ class ScriptedCapture:
         except BaseException:
             self.cell.close()
             raise
+        # pre-grasp backed off along the approach (G's x); the lift straight up (the same pose
+        # for a top grasp)
+        a = self.X_WG_grasp[:3, 0]
         self.X_WG_pre = self.X_WG_grasp.copy()
-        self.X_WG_pre[2, 3] += cfg.approach_height_m
+        self.X_WG_pre[:3, 3] -= (cfg.approach_height_m if a[2] < -0.7 else cfg.side_approach_m) * a
+        self.X_WG_lift = self.X_WG_grasp.copy()
+        self.X_WG_lift[2, 3] += cfg.approach_height_m
         self.planner = ArmPlanner(
             self.cell.model,
             self.cell.data.qpos,
@@ -228,7 +218,7 @@ class ScriptedCapture:
         self.phases[phase] = self.phases.get(phase, 0.0) + self.cell.time_s() - t0
 
     def pick(self) -> None:
-        """Approach from above, close the gripper, lift."""
+        """Approach along the grasp's approach axis, close the gripper, lift straight up."""
         cell, planner, name = self.cell, self.planner, self.asset.name
         self.report(0.02, "planning the pick")
         traj, _ = planner.to_pose(cell.joint_positions(), self.X_WG_pre)
@@ -244,7 +234,7 @@ class ScriptedCapture:
         self.X_GO = invert(planner.fk(q_grasp)) @ self.X_WO_placed
         self.held = HeldObject(name, self.X_GO)
         planner.sync(cell.data.qpos)
-        self._run("lift", planner.line(q_grasp, self.X_WG_pre, held=self.held, allowed=[(name, "stage")]))
+        self._run("lift", planner.line(q_grasp, self.X_WG_lift, held=self.held, allowed=[(name, "stage")]))
 
     def to_display(self) -> JointTrajectory:
         """Carry the object to the display pose; returns the planned wrist sweep from there."""
@@ -254,12 +244,40 @@ class ScriptedCapture:
         display_point = np.asarray(cell.config.scene.display_point_W, dtype=np.float64)
         centre_O = (np.asarray(self.asset.mesh.bounds[0]) + np.asarray(self.asset.mesh.bounds[1])) / 2
         p_G_centre = transform_points(self.X_GO, centre_O[None])[0]
-        R_display = self.X_WG_grasp[:3, :3]
-        X_WG_display = make_pose(R_display, display_point - R_display @ p_G_centre)
-        q_display = planner.ik(X_WG_display, cell.joint_positions(), self.held, free_axis="x")
+        q_display = None
+        failure: PlanningError | None = None
+        for R_display in self.display_orientations():
+            X_WG_display = make_pose(R_display, display_point - R_display @ p_G_centre)
+            try:
+                q_display = planner.ik(X_WG_display, cell.joint_positions(), self.held, free_axis="x")
+                break
+            except PlanningError as exc:
+                failure = exc
+        if q_display is None:
+            assert failure is not None
+            raise failure
         q_display = planner.centred_wrist(q_display)
         self._run("to_display", planner.to_q(cell.joint_positions(), q_display, self.held))
         return planner.sweep(cell.joint_positions(), self.held)
+
+    def display_orientations(self) -> list[NDArray[np.float64]]:
+        """``R_WG`` candidates of the display pose, in order: the grasp's own orientation when its
+        approach is steep (a top grasp: the turn about the vertical); for a horizontal approach the
+        gripper turned about the vertical so the approach lies across the camera's view, either way
+        (the turn about it then shows the object's top and bottom)."""
+        R = self.X_WG_grasp[:3, :3]
+        a = R[:, 0]
+        if abs(float(a[2])) > 0.7:
+            return [R]
+        z_C = self.cell.cameras()[self.cfg.camera].X_WC[:3, 2]
+        across = np.cross([0.0, 0.0, 1.0], z_C)
+        across /= np.linalg.norm(across)
+        out = []
+        for target in (across, -across):
+            ang = np.arctan2(a[0] * target[1] - a[1] * target[0], a[0] * target[0] + a[1] * target[1])
+            c, s = np.cos(ang), np.sin(ang)
+            out.append(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ R)
+        return out
 
     def sweep_without_capture(self, sweep: JointTrajectory) -> float:
         """Run the wrist sweep with no camera (physics only); returns its wall time (s)."""
@@ -354,11 +372,11 @@ class ScriptedCapture:
         return writer, time.perf_counter() - t, follow[0]
 
     def place(self) -> None:
-        """Put the object back where it was picked and retreat."""
+        """Put the object back where it was picked (down from above) and retreat along the approach."""
         cell, planner, name = self.cell, self.planner, self.asset.name
         self.report(0.82, "placing back")
         planner.sync(cell.data.qpos)
-        q_lift = planner.ik(self.X_WG_pre, cell.joint_positions(), self.held)
+        q_lift = planner.ik(self.X_WG_lift, cell.joint_positions(), self.held)
         self._run("place", planner.to_q(cell.joint_positions(), q_lift, self.held))
         self._run(
             "place",

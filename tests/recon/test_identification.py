@@ -7,7 +7,6 @@ import pytest
 
 from recon.identification import (
     ExcitationConfig,
-    closes_on_material,
     excitation_trajectory,
     fit_inertial_parameters,
     identify_in_sim,
@@ -15,8 +14,8 @@ from recon.identification import (
     params_from_log_cholesky,
     pseudo_inertia,
     regressor,
-    rim_grasp,
 )
+from robot.sim.scripted_grasps import closes_on_material, rim_grasp
 
 
 def _phi(m: float, c: np.ndarray, I_c: np.ndarray) -> np.ndarray:
