@@ -3,7 +3,8 @@
 - Gripper masks: the gripper's own geometry (palm, fingers at the measured opening and
   the adapter cylinder between flange and palm) ray-cast at its kinematic pose ``X_WG``
   through ``K`` and ``X_WC``; a pixel is gripper where the observed depth is not in front
-  of the rendered gripper (so the finger hidden behind the object is not masked).
+  of the rendered gripper (so the finger hidden behind the object is not masked); a drop-out
+  there is gripper unless the object mask takes it.
 - Object masks (automatic): pixels whose back-projected point lies in the region around
   the grasp (a box in the gripper frame G), outside the gripper geometry grown by a
   margin; small blobs dropped, holes filled, edges optionally refined with GrabCut.
@@ -342,8 +343,14 @@ class Segmenter:
     ) -> tuple[Mask, Mask]:
         c = self.config
         lo, hi = np.asarray(c.region_lo_G), np.asarray(c.region_hi_G)
-        depth_m = fill_invalid(np.ascontiguousarray(depth_m), c.fill_invalid_px)
         X_WG = self.X_WC @ invert(X_GC)
+        # a drop-out inside the gripper's silhouette is gripper unless the object claims it below:
+        # filled from a nearer neighbour (the palm's front face) it would hide a patch of a face
+        # seen at a grazing angle (a side grasp's palm: gripper IoU 0.963 -> 0.988)
+        grip_raw = (
+            gripper_mask(depth_m, K, self.X_WC, X_WG, opening_m, self.geometry, c.gripper_depth_tol_m) > 0
+        )
+        depth_m = fill_invalid(np.ascontiguousarray(depth_m), c.fill_invalid_px)
         grip = gripper_mask(depth_m, K, self.X_WC, X_WG, opening_m, self.geometry, c.gripper_depth_tol_m)
         cand = (depth_m > zr[0]) & (depth_m < zr[1]) & (grip == 0)
         vs, us = np.nonzero(cand)
@@ -370,7 +377,7 @@ class Segmenter:
         obj = _clean(obj, c.min_blob_fraction) & (grip == 0)
         if c.grabcut and obj.any():
             obj = grabcut_refine(rgb, obj, grip > 0, c.grabcut_band_px) & plausible
-        g = grip > 0
+        g = (grip > 0) | (grip_raw & ~obj)
         if c.gripper_dilate_px > 0:
             g = ndimage.binary_dilation(g, iterations=c.gripper_dilate_px)
         return (obj * 255).astype(np.uint8), (g * 255).astype(np.uint8)
