@@ -295,6 +295,27 @@ def _masked_points(dataset: Any, masks: Sequence[NDArray[np.uint8]], i: int) -> 
     return p_C, dataset.rgb(i)[vs, us]
 
 
+def inlier_score(src: Any, tgt: Any, voxel_m: float, color_tol: float) -> Callable[[F64], float]:
+    """``score(T)``: the fraction of ``src``'s points that ``T`` puts within 1.5 ``voxel_m`` of a
+    ``tgt`` point of a similar colour (mean |RGB| below ``color_tol``, 0-1) where both clouds carry
+    colour (so a symmetric object turned onto its twin pose, textured differently, scores low)."""
+    from scipy.spatial import cKDTree
+
+    sp = np.asarray(src.points)
+    coloured = src.has_colors() and tgt.has_colors()
+    sc, tc = (np.asarray(src.colors), np.asarray(tgt.colors)) if coloured else (None, None)
+    tree = cKDTree(np.asarray(tgt.points))
+
+    def score(T: F64) -> float:
+        dist, idx = tree.query(transform_points(T, sp), distance_upper_bound=1.5 * voxel_m)
+        ok = np.isfinite(dist)
+        if sc is not None and tc is not None:
+            ok[ok] = np.abs(sc[ok] - tc[idx[ok]]).mean(axis=1) < color_tol
+        return float(ok.mean())
+
+    return score
+
+
 def register_partial(
     src: Any,
     tgt: Any,
@@ -328,21 +349,9 @@ def register_partial(
                 return T
             d = max(d / 2, 1.5 * v)
 
-    from scipy.spatial import cKDTree
-
-    sp, tp = np.asarray(src.points), np.asarray(tgt.points)
+    tp = np.asarray(tgt.points)
     coloured = src.has_colors() and tgt.has_colors()
-    sc, tc = (np.asarray(src.colors), np.asarray(tgt.colors)) if coloured else (None, None)
-    tree = cKDTree(tp)
-
-    def score(T: F64) -> float:
-        """Inlier fraction: a neighbour within 1.5 voxels, of a similar colour where known
-        (so a symmetric object turned onto its twin pose, textured differently, scores low)."""
-        dist, idx = tree.query(transform_points(T, sp), distance_upper_bound=1.5 * v)
-        ok = np.isfinite(dist)
-        if sc is not None and tc is not None:
-            ok[ok] = np.abs(sc[ok] - tc[idx[ok]]).mean(axis=1) < config.align_color_tol
-        return float(ok.mean())
+    score = inlier_score(src, tgt, v, config.align_color_tol)
 
     T_icp = refine(np.eye(4))
     best, how, fit = T_icp, "icp", score(T_icp)
@@ -527,7 +536,8 @@ def align_to_initial(
     estimate, or by the tracked ``poses`` X_CO per frame where given: then ``C`` moves every
     tracked pose, ``X_CO @ C``) is registered to the initial observation (in O) by
     :func:`register_partial`. Returns (None, info) where the dataset has no initial
-    observation or the result fails the checks (inlier fraction, size of the correction).
+    observation or the result fails the checks (inlier fraction, size of the correction, an
+    inlier fraction no higher than the uncorrected poses' — ``info["fitness_uncorrected"]``).
     """
     init = initial_observation(dataset)
     if init is None:
@@ -563,12 +573,10 @@ def align_to_initial(
         T0 = np.eye(4)
         T0[:3, 3] = d * y_O
         starts.append(T0)
+    src, tgt = _cloud(P, Cc, v, 3 * v), _cloud(Q, Qc, v, 3 * v)
+    fit_prior = inlier_score(src, tgt, v, config.align_color_tol)(np.eye(4))
     T, how, fit = register_partial(
-        _cloud(P, Cc, v, 3 * v),
-        _cloud(Q, Qc, v, 3 * v),
-        config,
-        (_cloud(P, Cc, fv, 3 * fv), _cloud(Q, Qc, fv, 3 * fv)),
-        starts,
+        src, tgt, config, (_cloud(P, Cc, fv, 3 * fv), _cloud(Q, Qc, fv, 3 * fv)), starts
     )
     if config.initial_polish_m:
         # robust point-to-plane from the winner, kept unless it fits clearly worse
@@ -592,12 +600,16 @@ def align_to_initial(
         "grasp": g,
         "method": how,
         "fitness": fit,
+        "fitness_uncorrected": fit_prior,
         "correction_mm": dt * 1e3,
         "correction_deg": float(np.degrees(da)),
         "frames": n_read,
         "initial_points": len(Q),
     }
-    ok = fit >= config.align_min_fitness and dt <= config.initial_max_m
+    # no evidence, no move: a correction that does not raise the inlier fraction is noise (from
+    # the true poses it moved the soup can 2.8 mm at 0.757 -> 0.743, the YCB bowl 0.8 mm at
+    # 0.846 -> 0.825)
+    ok = fit >= config.align_min_fitness and dt <= config.initial_max_m and fit > fit_prior
     info["applied"] = bool(ok)
     return (invert(T) if ok else None), info
 

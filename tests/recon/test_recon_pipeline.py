@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 from PIL import Image
+from scipy.spatial.transform import Rotation
 
 from recon.backends import BACKENDS
 from recon.dataset import ScanDataset, read_matrix
@@ -203,18 +204,35 @@ def test_initial_observation_re_estimates_the_grasp_offset(
         P.append(transform_points(invert(src.gt_X_WO(i)) @ src.X_WC, p_C))
         C.append(rgb)
     X_WO_est = X_WG @ X_GO_est
-    ds = ScanDataset(_linked_copy(scan_dir, tmp_path / "scan", skip=(INITIAL_OBSERVATION,)))
-    assert align_to_initial(ds, masks, TrackerConfig()) == (None, {})
     true = [invert(r.X_WG_array) @ src.gt_X_WO(i) for i, r in enumerate(src.records)]
-    before = np.mean([pose_error(X_GO_est, t)[0] for t in true])
-    write_initial_observation(
-        ds.root, transform_points(X_WO_est, np.concatenate(P)), np.concatenate(C), X_WO_est
-    )
+    stage = (transform_points(X_WO_est, np.concatenate(P)), np.concatenate(C), X_WO_est)
+    # the scripted estimate is already right within 0.5 mm: the observation fits it as well as any
+    # correction, so none is applied ("no evidence, no move")
+    ds0 = ScanDataset(_linked_copy(scan_dir, tmp_path / "scan0", skip=(INITIAL_OBSERVATION,)))
+    write_initial_observation(ds0.root, *stage)
+    C0, info = align_to_initial(ds0, masks, TrackerConfig())
+    if C0 is None:
+        assert info["fitness"] <= info["fitness_uncorrected"]
+    # closing the fingers pushed the object: the estimate is 3 mm off along the closing axis and
+    # turned 1 degree about the approach; the stage cloud (made from the estimate's X_WO, i.e. in
+    # the frame the object really had) brings it back
+    S = np.eye(4)
+    S[:3, :3] = Rotation.from_euler("x", 1.0, degrees=True).as_matrix()
+    S[:3, 3] = (0.0, 0.003, 0.0)
+    X_GO_push = S @ X_GO_est
+    root = _linked_copy(scan_dir, tmp_path / "scan", skip=(INITIAL_OBSERVATION, "meta.json"))
+    meta = json.loads((scan_dir / "meta.json").read_text())
+    meta["grasps"][0]["X_GO_estimate"] = X_GO_push.tolist()
+    (root / "meta.json").write_text(json.dumps(meta))
+    ds = ScanDataset(root)
+    assert align_to_initial(ds, masks, TrackerConfig()) == (None, {})
+    before = np.mean([pose_error(X_GO_push, t)[0] for t in true])
+    assert before > 2.5e-3
+    write_initial_observation(ds.root, *stage)
     C0, info = align_to_initial(ds, masks, TrackerConfig())
-    assert C0 is not None and info["applied"]
-    err = np.array([pose_error(X_GO_est @ C0, t) for t in true])
+    assert C0 is not None and info["applied"] and info["fitness"] > info["fitness_uncorrected"]
+    err = np.array([pose_error(X_GO_push @ C0, t) for t in true])
     assert err[:, 0].mean() < 0.5e-3 and np.degrees(err[:, 1].mean()) < 0.3
-    assert err[:, 0].mean() < before
     (ds.root / INITIAL_OBSERVATION).write_bytes(b"not an npz")
     with pytest.raises(DatasetError, match=INITIAL_OBSERVATION):
         align_to_initial(ds, masks, TrackerConfig())
