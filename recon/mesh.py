@@ -1,10 +1,10 @@
 """From a backend's raw surface to a clean, closed, decimated mesh in a canonical frame.
 
 Steps: merge duplicate vertices, keep the largest connected component, close holes,
-orient faces outwards, decimate to a target face count (fast-simplification, quadric
-error) and check the result: watertight, consistently wound, edge- and vertex-manifold
-(manifold3d accepts it) with a positive volume. A decimation that breaks any check is
-retried gentler, then dropped. The canonical object frame O' has its origin at the
+orient faces outwards, decimate to a target face count (:mod:`recon.decimate`: quadric
+error, else a topology-preserving simplification) and check the result: watertight,
+consistently wound, edge- and vertex-manifold (manifold3d accepts it) with a positive volume.
+A decimation that breaks any check is not used. The canonical object frame O' has its origin at the
 mesh's volume centroid and its axes parallel to the tracking frame O (the frame of the
 first grasp's ``X_GO`` estimate); ``X_OO'`` is returned. Units: metres.
 """
@@ -200,24 +200,16 @@ def _orient(mesh: trimesh.Trimesh) -> None:
 
 
 def _decimate(mesh: trimesh.Trimesh, target: int) -> tuple[trimesh.Trimesh, dict[str, Any]]:
-    import fast_simplification
+    """:func:`recon.decimate.decimate` with this module's repair (close, orient, separate pinches)
+    and checks (:func:`mesh_checks`)."""
+    from recon.decimate import decimate
 
-    if target <= 0 or len(mesh.faces) <= target:
-        return mesh, {"decimated": False}
-    for extra in (1.0, 1.5, 2.5):
-        reduction = max(0.0, min(0.99, 1.0 - extra * target / len(mesh.faces)))
-        v, f = fast_simplification.simplify(
-            np.asarray(mesh.vertices, np.float32),
-            np.asarray(mesh.faces, np.int32),
-            target_reduction=reduction,
-        )
-        cand = _separate_coincident(
-            _close(trimesh.Trimesh(np.asarray(v, np.float64), np.asarray(f, np.int64), process=False), True)
-        )
-        chk = mesh_checks(cand)
-        if chk["ok"]:
-            return cand, {"decimated": True, "reduction": reduction}
-    return mesh, {"decimated": False, "reason": "every decimation broke a check; kept the full mesh"}
+    return decimate(
+        mesh,
+        target,
+        check=lambda m: bool(mesh_checks(m)["ok"]),
+        repair=lambda m: _separate_coincident(_close(m, True)),
+    )
 
 
 def build_mesh(
