@@ -14,19 +14,23 @@ with the frame's depth.
   (visual-hull) boundary elsewhere.
 
 The voxel size follows the object's size: ``longest side / voxels_across`` clipped to
-``[min_voxel_m, max_voxel_m]``. Units: metres.
+``[min_voxel_m, max_voxel_m]``; a thin-walled object (most of its points have a point seen from
+the other side within ``thin_wall_m``: a bowl) is fused finer (``thin_voxel_m``, ``thin_trunc_m``).
+The extracted surface is then moved onto the observed points seen from each side
+(:mod:`recon.backends.snap`), which takes off the thickening a TSDF gives a thin wall. Units: metres.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
 from recon.backends import BackendResult, FusionInput, Progress
+from recon.backends.snap import SnapConfig, observed_points, snap_mesh, thin_wall_fraction
 from robot.errors import InvalidInputError
 from robot.transforms import invert, transform_points
 
@@ -79,6 +83,27 @@ class TSDFConfig:
     the residual misalignment of the two observations)."""
     ray_chunk: int = 2048
     """Rays carved per vectorised chunk (memory: chunk x steps x 3 floats)."""
+    thin_fraction: float = 0.3
+    """An object counts as thin-walled when at least this fraction of its observed points has a
+    point within ``thin_wall_m`` seen from the other side (:func:`recon.backends.snap.thin_wall_fraction`;
+    the YCB bowl 0.70, the bottle 0.04); it is then fused at ``thin_voxel_m`` / ``thin_trunc_m``."""
+    thin_wall_m: float = 0.002
+    """Largest distance (m) between the two sides of a thin wall."""
+    thin_max_dot: float = -0.3
+    """Two points are seen from opposite sides when their view directions' cosine is below this."""
+    thin_voxel_m: float = 0.001
+    """Largest voxel (m) of a thin-walled object (YCB bowl, 0.9 mm wall, Chamfer 1.03 -> 0.93 mm
+    from the 1.44 mm its size gives, both with the snap)."""
+    thin_trunc_m: float = 0.0025
+    """Truncation (m) of a thin-walled object (the default 4 voxels, at least 4 mm, thickens the
+    wall by millimetres; with the snap the rest of the thickening is taken off)."""
+    snap: SnapConfig = field(default_factory=SnapConfig)
+    """Move the extracted surface onto the observed points seen from each side
+    (:mod:`recon.backends.snap`: a thin wall comes out of the TSDF thickened)."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.snap, dict):  # from asdict() (the pipeline creates backends by keyword)
+            self.snap = SnapConfig(**self.snap)
 
 
 def carve_rays(
@@ -149,12 +174,16 @@ class TSDFBackend:
     def __init__(self, config: TSDFConfig) -> None:
         self.config = config
 
-    def _grid(self, inputs: FusionInput, idx: list[int]) -> tuple[F64, float, tuple[int, int, int]]:
+    def _grid(
+        self, inputs: FusionInput, idx: list[int], thin: bool = False
+    ) -> tuple[F64, float, tuple[int, int, int]]:
         c = self.config
         P = object_points_O(inputs, idx, "fusion")
         lo, hi = np.percentile(P, 0.05, axis=0), np.percentile(P, 99.95, axis=0)
         size = float((hi - lo).max())
         vox = c.voxel_size_m or float(np.clip(size / c.voxels_across, c.min_voxel_m, c.max_voxel_m))
+        if thin:
+            vox = min(vox, c.thin_voxel_m)
         lo = lo - c.margin_m
         hi = hi + c.margin_m
         shape = tuple(int(s) for s in np.ceil((hi - lo) / vox).astype(int) + 1)
@@ -174,8 +203,9 @@ class TSDFBackend:
         if n == 0:
             raise InvalidInputError("fusion: no frames")
         idx = sorted(set(np.linspace(0, n - 1, min(n, c.max_frames)).round().astype(int).tolist()))
-        origin, vox, shape = self._grid(inputs, idx)
-        trunc = max(c.trunc_voxels * vox, c.min_trunc_m)
+        thin = thin_wall_fraction(*observed_points(inputs, idx, 1500), c.thin_wall_m, c.thin_max_dot)
+        origin, vox, shape = self._grid(inputs, idx, thin >= c.thin_fraction)
+        trunc = c.thin_trunc_m if thin >= c.thin_fraction else max(c.trunc_voxels * vox, c.min_trunc_m)
         ii, jj, kk = np.meshgrid(*(np.arange(s, dtype=np.float32) for s in shape), indexing="ij")
         P = (
             np.stack([ii.ravel(), jj.ravel(), kk.ravel()], 1) * np.float32(vox) + origin.astype(np.float32)
@@ -251,11 +281,16 @@ class TSDFBackend:
         vol = np.pad(vol, 1, constant_values=1.0)
         if vol.min() >= 0 or vol.max() <= 0:
             raise InvalidInputError("fusion: the fused volume holds no surface (check masks and poses)")
-        verts, faces, _, _ = marching_cubes(vol, level=0.0, spacing=(vox, vox, vox), allow_degenerate=True)
+        verts, faces, grad, _ = marching_cubes(vol, level=0.0, spacing=(vox, vox, vox), allow_degenerate=True)
         verts = verts - vox + origin  # undo the padding
         g = np.clip(np.rint((verts - origin) / vox).astype(int), 0, np.array(shape) - 1)
         gi = np.ravel_multi_index((g[:, 0], g[:, 1], g[:, 2]), shape)
         observed = seen[gi] & (np.abs(field[gi]) < 0.999)
+        snapped = 0
+        if c.snap.enabled:
+            # skimage's normals point down the field's gradient (inward here): outward is -grad
+            pts, views = observed_points(inputs, idx, c.snap.per_frame)
+            verts, snapped = snap_mesh(verts, faces, -grad, observed, pts, views, c.snap)
         colours = np.full((len(verts), 3), 128, np.uint8)
         has = colw[gi] > 0
         colours[has] = np.clip(col[gi[has]] / colw[gi[has], None], 0, 255).astype(np.uint8)
@@ -268,6 +303,8 @@ class TSDFBackend:
             "seen_voxels": int(seen.sum()),
             "free_voxels": int((free > 0).sum()),
             "ray_carved_unseen_voxels": ray_carved,
+            "snapped_vertices": snapped,
+            "thin_wall_fraction": thin,
             "wall_s": time.perf_counter() - t0,
         }
         return BackendResult(
