@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from recon.color_refine import TurnConfig, align_turn, refine_turns
 from recon.dataset import read_initial_observation
 from recon.pose_refine import RefineConfig, interpolate_corrections, polish, refine_keyframes
 from robot.errors import DatasetError
@@ -152,6 +153,9 @@ class TrackerConfig:
     refine: RefineConfig = field(default_factory=RefineConfig)
     """With kinematics: every keyframe refined against a model of all keyframes, anchored to its
     prior and median-smoothed over time (:mod:`recon.pose_refine`), instead of frame-to-model ICP."""
+    turn: TurnConfig = field(default_factory=TurnConfig)
+    """After the keyframe refinement: each keyframe's turn about a direction the geometry leaves
+    free (a bottle's or a bowl's axis) from colour (:mod:`recon.color_refine`)."""
     initial_polish_m: tuple[float, ...] = (0.004, 0.003, 0.002)
     """After the initial alignment, a robust (Tukey) point-to-plane refinement at these distances
     (m; empty: none), kept unless its inlier fraction drops by more than 0.01."""
@@ -852,7 +856,26 @@ class Tracker:
             C0, init_info = align_to_initial(dataset, masks, c, poses=out)
             if C0 is not None:
                 out = [X @ C0 for X in out]  # O becomes the initial observation's frame
+                if c.turn.enabled:
+                    E, init_info["turn"] = _turn_to_initial(dataset, masks, out, c)
+                    out = [X @ invert(E) for X in out]
         return TrackResult(out, method, slips, fitness, align_info, init_info)
+
+
+def _turn_to_initial(
+    dataset: Any, masks: Sequence[NDArray[np.uint8]], poses: Sequence[F64], c: TrackerConfig
+) -> tuple[F64, dict[str, float]]:
+    """The turn about a free axis (:func:`recon.color_refine.align_turn`) that matches grasp 0's
+    tracked model to the initial observation's colours; ``X_CO @ E^-1`` applies it."""
+    init = initial_observation(dataset)
+    offs = grasp_offsets(dataset)
+    order, frames = _grasp_frames(dataset, offs)
+    X_CW = invert(dataset.X_WC)
+    per = [invert(X_CW @ dataset.records[i].X_WG_array) @ poses[i] for i in range(len(dataset))]
+    part = _partial_model(dataset, masks, frames[order[0]], np.eye(4), c.align_frames, per) if order else None
+    if init is None or part is None:
+        return np.eye(4), {"applied": 0.0}
+    return align_turn(part[0], part[1], init[0], init[1], c.turn)
 
 
 def _track_refined(
@@ -873,19 +896,24 @@ def _track_refined(
         for r, g in zip(dataset.records, grasp, strict=True)
     ]
     stride = max(1, int(np.ceil(n / c.max_icp_frames)))
-    keys, pts = [], []
+    keys, pts, cols = [], [], []
     for i in range(0, n, stride):
         if not np.any(dataset.depth(i) > 0):
             raise DatasetError(f"{dataset.root / 'depth'}: frame {i} has no valid depth (all zero)")
-        p_C, _ = _masked_points(dataset, masks, i)
+        p_C, rgb = _masked_points(dataset, masks, i)
         if len(p_C) >= 50:
             keys.append(i)
-            pts.append(np.asarray(_cloud(p_C, None, c.voxel_m, None).points))
+            pc = _cloud(p_C, rgb, c.voxel_m, None)
+            pts.append(np.asarray(pc.points))
+            cols.append((np.asarray(pc.colors) * 255).astype(np.uint8))
         report(0.5 * (i + 1) / n, f"reading keyframe {i + 1}/{n}")
     if len(keys) < 2:
         return priors, ["prior"] * n, [0.0] * n
     report(0.5, "refining the keyframes against a model of all of them")
     X_k, fit_k, _ = refine_keyframes([priors[i] for i in keys], pts, [grasp[i] for i in keys], c.refine)
+    if c.turn.enabled:
+        report(0.9, "refining the keyframes' turn about a free axis from colour")
+        X_k, _ = refine_turns(X_k, pts, cols, [grasp[i] for i in keys], c.turn)
     D_k = [invert(priors[i]) @ X for i, X in zip(keys, X_k, strict=True)]
     D = interpolate_corrections(n, keys, D_k, grasp)
     out = [P @ Di for P, Di in zip(priors, D, strict=True)]
