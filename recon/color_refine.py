@@ -44,7 +44,7 @@ class TurnConfig:
 
     enabled: bool = True
     """Refine the keyframes' turn about a free direction from colour."""
-    max_ambiguity: float = 0.02
+    max_ambiguity: float = 0.04
     """A direction counts as free when its eigenvalue is below this fraction of the largest."""
     rounds: int = 3
     """Model rebuild + registration + smoothing rounds."""

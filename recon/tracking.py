@@ -913,7 +913,11 @@ def _track_refined(
     X_k, fit_k, _ = refine_keyframes([priors[i] for i in keys], pts, [grasp[i] for i in keys], c.refine)
     if c.turn.enabled:
         report(0.9, "refining the keyframes' turn about a free axis from colour")
-        X_k, _ = refine_turns(X_k, pts, cols, [grasp[i] for i in keys], c.turn)
+        X_t, turned = refine_turns(X_k, pts, cols, [grasp[i] for i in keys], c.turn)
+        if turned.get("applied"):
+            # the turn's axis is the model's estimate: geometry re-fits the tilt it brought in,
+            # its anchor keeps the turn where colour put it
+            X_k, fit_k, _ = refine_keyframes(X_t, pts, [grasp[i] for i in keys], c.refine)
     D_k = [invert(priors[i]) @ X for i, X in zip(keys, X_k, strict=True)]
     D = interpolate_corrections(n, keys, D_k, grasp)
     out = [P @ Di for P, Di in zip(priors, D, strict=True)]
