@@ -83,10 +83,11 @@ class TSDFConfig:
     the residual misalignment of the two observations)."""
     ray_chunk: int = 2048
     """Rays carved per vectorised chunk (memory: chunk x steps x 3 floats)."""
-    thin_fraction: float = 0.3
+    thin_fraction: float = 0.5
     """An object counts as thin-walled when at least this fraction of its observed points has a
     point within ``thin_wall_m`` seen from the other side (:func:`recon.backends.snap.thin_wall_fraction`;
-    the YCB bowl 0.70, the bottle 0.04); it is then fused at ``thin_voxel_m`` / ``thin_trunc_m``."""
+    the YCB bowl 0.70; the L-block 0.33 from its inner corner, the cans 0.14-0.15, the boxes 0.12-0.13,
+    the bottle, mug and generated bowl 0.02-0.05); it is then fused at ``thin_voxel_m`` / ``thin_trunc_m``."""
     thin_wall_m: float = 0.002
     """Largest distance (m) between the two sides of a thin wall."""
     thin_max_dot: float = -0.3
