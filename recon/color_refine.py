@@ -69,6 +69,11 @@ class TurnConfig:
     """Median filter over this many consecutive keyframes of one grasp."""
     max_points: int = 1500
     """At most about this many points per keyframe."""
+    keyframes: bool = False
+    """Also refine each keyframe's turn (:func:`refine_turns`, then a geometric re-fit), not only the
+    tracked model's turn to the initial observation (:func:`align_turn`). Off: on the bottle and the
+    generated bowl it took the raw rotation from 0.49 / 0.55 to 0.25 / 0.23 degrees, but on the
+    YCB soup can it smeared the surface (seen F1@1 0.97 -> 0.85) and the YCB bowl's (F1@1 0.80 -> 0.77)."""
     search_deg: float = 6.0
     """Turns searched (degrees either way) when the tracked model meets the initial observation."""
     search_step_deg: float = 0.25
@@ -105,6 +110,9 @@ def free_direction(points: F64, normals: F64, max_ratio: float = 1.0) -> tuple[F
     omega = u[:3] / r
     norm = float(np.linalg.norm(omega))
     omega, v = omega / norm, u[3:] / norm
+    # a pure turn: no slide along the axis (where the caps are barely seen, the slide is nearly
+    # free too, and the two least constrained motions mix; colour must not move the object along it)
+    v = v - np.dot(v, omega) * omega
     v = v - np.cross(omega, c)  # the same motion about the origin of the frame
     return omega, v, float(ratios[j])
 

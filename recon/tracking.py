@@ -911,7 +911,7 @@ def _track_refined(
         return priors, ["prior"] * n, [0.0] * n
     report(0.5, "refining the keyframes against a model of all of them")
     X_k, fit_k, _ = refine_keyframes([priors[i] for i in keys], pts, [grasp[i] for i in keys], c.refine)
-    if c.turn.enabled:
+    if c.turn.enabled and c.turn.keyframes:
         report(0.9, "refining the keyframes' turn about a free axis from colour")
         X_t, turned = refine_turns(X_k, pts, cols, [grasp[i] for i in keys], c.turn)
         if turned.get("applied"):
