@@ -18,10 +18,11 @@ estimates one scalar per keyframe, its motion along that direction, a few times 
 3. median-filter the scalars over neighbouring keyframes of the same grasp, and remove their
    mean (the model's own turn is a gauge the initial observation fixes afterwards).
 
-The tracker (:mod:`recon.tracking`) then re-fits the turned keyframes geometrically (the axis is
-the model's estimate: a turn about a slightly wrong one tilts them; the refinement's anchor keeps
-the turn) and, after the initial alignment, :func:`align_turn` matches the tracked model's turn
-to the initial observation's colours.
+With ``TurnConfig.keyframes`` (off by default: it smeared the YCB soup can's surface) the tracker
+(:mod:`recon.tracking`) runs it and re-fits the turned keyframes geometrically (the axis is the
+model's estimate: a turn about a slightly wrong one tilts them; the refinement's anchor keeps the
+turn). Always, after the initial alignment, :func:`align_turn` matches the tracked model's turn to
+the initial observation's colours (one turn for every frame: the surface is unchanged).
 
 Frames: C camera, O object. Units: m, rad; intensities 0-1.
 """

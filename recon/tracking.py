@@ -154,8 +154,9 @@ class TrackerConfig:
     """With kinematics: every keyframe refined against a model of all keyframes, anchored to its
     prior and median-smoothed over time (:mod:`recon.pose_refine`), instead of frame-to-model ICP."""
     turn: TurnConfig = field(default_factory=TurnConfig)
-    """After the keyframe refinement: each keyframe's turn about a direction the geometry leaves
-    free (a bottle's or a bowl's axis) from colour (:mod:`recon.color_refine`)."""
+    """The turn about a direction the geometry leaves free (a bottle's or a bowl's axis) from
+    colour (:mod:`recon.color_refine`): the tracked model's turn matched to the initial
+    observation, and with ``turn.keyframes`` each keyframe's after the keyframe refinement."""
     initial_polish_m: tuple[float, ...] = (0.004, 0.003, 0.002)
     """After the initial alignment, a robust (Tukey) point-to-plane refinement at these distances
     (m; empty: none), kept unless its inlier fraction drops by more than 0.01."""
