@@ -614,8 +614,11 @@ def align_to_initial(
     # no evidence, no move: a correction that does not raise the inlier fraction is noise (from
     # the true poses it moved the soup can 2.8 mm at 0.757 -> 0.743, the YCB bowl 0.8 mm at
     # 0.846 -> 0.825)
-    ok = fit >= config.align_min_fitness and dt <= config.initial_max_m and fit > fit_prior
+    registered = fit >= config.align_min_fitness and dt <= config.initial_max_m
+    ok = registered and fit > fit_prior
     info["applied"] = bool(ok)
+    # the model lies on the initial observation, corrected or (no gain) as it was
+    info["registered"] = bool(registered)
     return (invert(T) if ok else None), info
 
 
@@ -869,9 +872,9 @@ class Tracker:
             C0, init_info = align_to_initial(dataset, masks, c, poses=out)
             if C0 is not None:
                 out = [X @ C0 for X in out]  # O becomes the initial observation's frame
-                if c.turn.enabled:
-                    E, init_info["turn"] = _turn_to_initial(dataset, masks, out, c)
-                    out = [X @ invert(E) for X in out]
+            if c.turn.enabled and init_info.get("registered"):
+                E, init_info["turn"] = _turn_to_initial(dataset, masks, out, c)
+                out = [X @ invert(E) for X in out]
         return TrackResult(out, method, slips, fitness, align_info, init_info)
 
 
