@@ -46,13 +46,13 @@ from bench.objects import object_sources
 from bench.recon import _reference, capture_object
 from bench.report import write_results
 from recon.backends import FusionInput
-from recon.backends.neural import NeuralBackend, NeuralConfig
+from recon.backends.neural import NeuralBackend, NeuralConfig, training_frames
 from recon.dataset import ScanDataset, read_matrix
 from recon.mesh import MeshConfig, build_mesh, load_mesh
 from recon.metrics import MetricsConfig, evaluate
 from recon.pipeline import ReconConfig, _read_masks, reconstruct
 from recon.segmentation import gripper_volume_O
-from robot.transforms import invert
+from robot.transforms import invert, transform_points
 
 VARIANTS: dict[str, dict[str, Any]] = {
     "i_mask_only": {"alpha_transparent": False, "exclude_gripper": False, "depth_weight": 0.0},
@@ -63,11 +63,13 @@ VARIANTS: dict[str, dict[str, Any]] = {
 """Recipe switches per variant (the rest of :class:`NeuralConfig` is shared)."""
 
 
-def fusion_input(ds: ScanDataset, run: Path) -> FusionInput:
-    """The backend input of a finished pipeline run: frames, its masks and tracked poses."""
+def fusion_input(ds: ScanDataset, run: Path, masks: str = "pipeline") -> FusionInput:
+    """The backend input of a finished pipeline run: frames, its masks (``masks="truth"``: the
+    simulator's true object and gripper masks from ``ground_truth/`` instead) and tracked poses."""
     n = len(ds)
-    objs = _read_masks(run / "segmentation/masks", n, "object mask")
-    grips = _read_masks(run / "segmentation/gripper_masks", n, "gripper mask")
+    seg = run / "segmentation" if masks == "pipeline" else ds.root / "ground_truth"
+    objs = _read_masks(seg / "masks", n, "object mask")
+    grips = _read_masks(seg / "gripper_masks", n, "gripper mask")
     X_CO = [read_matrix(run / "tracking/ob_in_cam" / f"{i:06d}.txt", (4, 4)) for i in range(n)]
     X_CW = invert(ds.X_WC)
     vols = [
@@ -79,21 +81,52 @@ def fusion_input(ds: ScanDataset, run: Path) -> FusionInput:
     )
 
 
+def gripper_hidden(
+    points_O: np.ndarray, inputs: FusionInput, frames: list[int], margin_m: float = 0.003
+) -> np.ndarray:
+    """True for points (N, 3) in O that some frame of ``frames`` sees behind the gripper: they
+    project into its gripper mask, at a depth more than ``margin_m`` beyond the measured one (the
+    finger in front). These are the points variant (ii) trains as transparent along the finger's rays."""
+    hidden = np.zeros(len(points_O), bool)
+    H, W = inputs.depth_m[0].shape
+    K = inputs.K
+    for i in frames:
+        p = transform_points(inputs.X_CO[i], points_O)
+        z = np.where(p[:, 2] > 1e-3, p[:, 2], 1.0)
+        u = np.rint(p[:, 0] / z * K[0, 0] + K[0, 2]).astype(int)
+        v = np.rint(p[:, 1] / z * K[1, 1] + K[1, 2]).astype(int)
+        ok = np.flatnonzero((p[:, 2] > 1e-3) & (u >= 0) & (u < W) & (v >= 0) & (v < H))
+        d = inputs.depth_m[i][v[ok], u[ok]]
+        hit = (inputs.gripper_masks[i][v[ok], u[ok]] > 0) & (d > 0) & (p[ok, 2] > d + margin_m)
+        hidden[ok[hit]] = True
+    return hidden
+
+
 def surface_rates(
     raw: trimesh.Trimesh,
     reference: trimesh.Trimesh,
     X_ref_raw: np.ndarray,
     samples: int,
     tol_m: float = 0.005,
+    inputs: FusionInput | None = None,
+    frames: list[int] | None = None,
 ) -> dict[str, float]:
-    """Floater and hole rates (area-sampled, ``tol_m``) of a raw surface placed by ``X_ref_raw``."""
+    """Floater and hole rates (area-sampled, ``tol_m``) of a raw surface placed by ``X_ref_raw``;
+    with ``inputs`` and ``frames`` also ``gripper_hole_rate``: the hole rate over the reference
+    surface some of those frames see behind the gripper (:func:`gripper_hidden`), and the share
+    of the reference that is (``gripper_hidden_share``)."""
     r = raw.copy()
     r.apply_transform(X_ref_raw)
     pr = trimesh.sample.sample_surface(r, samples, seed=0)[0]
     pg = trimesh.sample.sample_surface(reference, samples, seed=1)[0]
     dr, _ = cKDTree(pg).query(pr, workers=-1)
     dg, _ = cKDTree(pr).query(pg, workers=-1)
-    return {"floater_rate": float((dr > tol_m).mean()), "hole_rate": float((dg > tol_m).mean())}
+    out = {"floater_rate": float((dr > tol_m).mean()), "hole_rate": float((dg > tol_m).mean())}
+    if inputs is not None and frames:
+        hid = gripper_hidden(transform_points(invert(X_ref_raw), pg), inputs, frames)
+        out["gripper_hidden_share"] = float(hid.mean())
+        out["gripper_hole_rate"] = float((dg[hid] > tol_m).mean()) if hid.any() else float("nan")
+    return out
 
 
 def score(
@@ -102,8 +135,11 @@ def score(
     observed: np.ndarray,
     reference: trimesh.Trimesh,
     samples: int,
+    inputs: FusionInput | None = None,
+    frames: list[int] | None = None,
 ) -> dict[str, Any]:
-    """Mesh stage + metrics of a raw backend surface in O."""
+    """Mesh stage + metrics of a raw backend surface in O (with ``inputs`` and ``frames``, also the
+    hole rate behind the gripper, see :func:`surface_rates`)."""
     t0 = time.perf_counter()
     res = build_mesh(verts, faces, observed, MeshConfig())
     t1 = time.perf_counter()
@@ -120,7 +156,8 @@ def score(
         "volume_iou": sc.get("volume_iou"),
         "watertight": bool(res.checks.get("ok")),
     }
-    row.update(surface_rates(trimesh.Trimesh(verts, faces, process=False), reference, X_ref_raw, samples))
+    raw = trimesh.Trimesh(verts, faces, process=False)
+    row.update(surface_rates(raw, reference, X_ref_raw, samples, inputs=inputs, frames=frames))
     return row
 
 
@@ -135,7 +172,6 @@ def rendered_fog(
     it stays below the mesh level (``floater_rate`` sees only the extracted surface)."""
     import torch
 
-    from recon.backends.neural import training_frames
     from recon.backends.neural_render import pixel_rays, ray_box, render
 
     field, c = backend.field, backend.config
@@ -204,9 +240,16 @@ def renders(
 
 
 def run_object(
-    label: str, source: str, work: Path, cfg: NeuralConfig, samples: int, png_dir: Path | None
+    label: str,
+    source: str,
+    work: Path,
+    cfg: NeuralConfig,
+    samples: int,
+    png_dir: Path | None,
+    masks: str = "pipeline",
 ) -> list[dict[str, Any]]:
-    """Capture, reconstruct with tsdf, train the four variants and score them."""
+    """Capture, reconstruct with tsdf, train the four variants and score them (``masks``: see
+    :func:`fusion_input`; the tsdf row always uses the pipeline's)."""
     scan = work / f"scan_{label}"
     if not (scan / "meta.json").is_file():
         capture_object(label, source, scan)
@@ -216,22 +259,26 @@ def run_object(
     rep = reconstruct(ds, run, ReconConfig(texture_enabled=False)).report  # no texture: scored on geometry
     ref = _reference(source)
     raw = load_mesh(run / "fusion/raw.ply")
+    inputs = fusion_input(ds, run, masks)
+    frames = training_frames(len(ds), cfg.max_frames)  # the frames every variant trains on
     rows = [
         {
             "object": label,
             "variant": "tsdf",
+            "masks": "pipeline",
             **score(
                 np.asarray(raw.vertices),
                 np.asarray(raw.faces),
                 np.load(run / "fusion/observed.npy"),
                 ref,
                 samples,
+                inputs,
+                frames,
             ),
             "train_s": float(rep["stage_wall_s"].get("fusion", time.perf_counter() - t0)),
         }
     ]
     print(rows[-1], flush=True)
-    inputs = fusion_input(ds, run)
     trained: dict[str, NeuralBackend] = {}
     for name, switches in VARIANTS.items():
         vc = NeuralConfig(**{**asdict(cfg), **switches})
@@ -245,7 +292,8 @@ def run_object(
         row = {
             "object": label,
             "variant": name,
-            **score(res.vertices, res.faces, res.vertex_observed, ref, samples),
+            "masks": masks,
+            **score(res.vertices, res.faces, res.vertex_observed, ref, samples, inputs, frames),
         }
         row.update(rendered_fog(b, inputs))
         row.update({k: res.info[k] for k in ("train_s", "train_cpu_s", "iterations")})
@@ -254,7 +302,8 @@ def run_object(
         print(row, flush=True)
     if png_dir is not None:
         try:  # a failed picture must not lose the rows
-            png = renders(trained, inputs, png_dir / f"neural_ablation_{label}.png")
+            suffix = "" if masks == "pipeline" else f"_{masks}_masks"
+            png = renders(trained, inputs, png_dir / f"neural_ablation_{label}{suffix}.png")
             print(f"  renders: {png}", flush=True)
         except Exception as exc:
             print(f"  renders failed: {type(exc).__name__}: {exc}", flush=True)
@@ -273,6 +322,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--iterations", type=int, default=NeuralConfig.iterations)
     ap.add_argument("--rays", type=int, default=NeuralConfig.rays_per_batch)
     ap.add_argument("--max-train-s", type=float, default=NeuralConfig.max_train_s)
+    ap.add_argument("--tv-density", type=float, default=NeuralConfig.tv_density)
+    ap.add_argument(
+        "--masks",
+        choices=("pipeline", "truth"),
+        default="pipeline",
+        help="masks the variants train on: the pipeline's segmentation, or the simulator's true masks",
+    )
     ap.add_argument("--stack-every", type=float, default=0.0, help="dump stacks every S seconds (0: off)")
     ap.add_argument("--work", type=Path, default=None, help="keep scans and runs here (default: a temp dir)")
     args = ap.parse_args(argv)
@@ -292,6 +348,7 @@ def main(argv: list[str] | None = None) -> None:
         iterations=args.iterations,
         rays_per_batch=args.rays,
         max_train_s=args.max_train_s,
+        tv_density=args.tv_density,
     )
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="bench_neural_") as tmp:
@@ -300,7 +357,7 @@ def main(argv: list[str] | None = None) -> None:
         for label, source in objs:
             print(f"== {label}", flush=True)
             try:
-                rows.extend(run_object(label, source, work, cfg, args.samples, args.png))
+                rows.extend(run_object(label, source, work, cfg, args.samples, args.png, args.masks))
             except Exception as exc:
                 rows.append({"object": label, "error": f"{type(exc).__name__}: {exc}"})
                 print(rows[-1], flush=True)
