@@ -20,7 +20,11 @@ the largest component, which would hide detached floaters) placed by the registr
 the finished mesh; ``chamfer_mm`` of the finished (cleaned, closed) mesh as in
 :mod:`bench.recon`; ``train_s``; and, a second floater measure that also sees what stays below
 the mesh level (a fog), ``fog_opacity`` / ``fog_px_rate``: the opacity the field renders on
-held-out frames where they see no object (:func:`rendered_fog`). The TSDF row gives the same scores for comparison.
+held-out frames where they see no object (:func:`rendered_fog`); a hole measure aimed at what (iii)
+adds, ``gripper_hole_rate``: the hole rate over the reference surface some training frame sees
+behind the gripper (:func:`gripper_hidden`). The TSDF row gives the same scores for comparison.
+``--masks truth`` trains the variants on the simulator's true masks instead of the pipeline's
+(which leave a few % of each frame's object pixels out, and (ii)-(iv) train those as transparent).
 ``--png`` writes renders of the four trained fields side by side (two training views).
 """
 
@@ -322,7 +326,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--iterations", type=int, default=NeuralConfig.iterations)
     ap.add_argument("--rays", type=int, default=NeuralConfig.rays_per_batch)
     ap.add_argument("--max-train-s", type=float, default=NeuralConfig.max_train_s)
-    ap.add_argument("--tv-density", type=float, default=NeuralConfig.tv_density)
+    ap.add_argument(
+        "--tv-density",
+        type=float,
+        default=0.001,
+        help="density TV weight of every variant (the backend's default 0.01 keeps (i)-(iii) a soft fog)",
+    )
     ap.add_argument(
         "--masks",
         choices=("pipeline", "truth"),

@@ -72,7 +72,9 @@ class NeuralConfig:
     lr_final_factor: float = 0.1
     """Learning rates decay exponentially to this factor at the last iteration."""
     tv_density: float = 0.01
-    """Weight of the density's total variation."""
+    """Weight of the density's total variation (on the raw density). Without depth supervision
+    0.01 holds the field to a soft fog (99.9 % of the grid below 1.1 per voxel on the cracker box's
+    (iii)), so ``bench.neural_ablation`` runs all variants at 0.001 (docs/neural.md)."""
     tv_colour_ratio: float = 0.1
     """Colour TV weight relative to the density's."""
     distortion_weight: float = 0.002
