@@ -162,6 +162,7 @@ def score(
     }
     raw = trimesh.Trimesh(verts, faces, process=False)
     row.update(surface_rates(raw, reference, X_ref_raw, samples, inputs=inputs, frames=frames))
+    row["X_ref_raw"] = X_ref_raw.tolist()
     return row
 
 
@@ -299,6 +300,17 @@ def run_object(
             "masks": masks,
             **score(res.vertices, res.faces, res.vertex_observed, ref, samples, inputs, frames),
         }
+        # the same rates with the reference placed as for the tsdf row: every variant shares the
+        # poses, so this placement does not depend on how well a poor surface registers
+        tsdf_pose = surface_rates(
+            trimesh.Trimesh(res.vertices, res.faces, process=False),
+            ref,
+            np.asarray(rows[0]["X_ref_raw"]),
+            samples,
+            inputs=inputs,
+            frames=frames,
+        )
+        row.update({f"{k}_tsdf_pose": v for k, v in tsdf_pose.items()})
         row.update(rendered_fog(b, inputs))
         row.update({k: res.info[k] for k in ("train_s", "train_cpu_s", "iterations")})
         row["samples_per_ray"] = res.info["samples_per_ray"]
