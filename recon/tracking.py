@@ -541,8 +541,8 @@ def align_to_initial(
     estimate, or by the tracked ``poses`` X_CO per frame where given: then ``C`` moves every
     tracked pose, ``X_CO @ C``) is registered to the initial observation (in O) by
     :func:`register_partial`. Returns (None, info) where the dataset has no initial
-    observation or the result fails the checks (inlier fraction, size of the correction, an
-    inlier fraction no higher than the uncorrected poses' — ``info["fitness_uncorrected"]``).
+    observation or the result fails the checks (inlier fraction, size of the correction);
+    ``info["fitness_uncorrected"]`` is the inlier fraction of the poses as they came.
     """
     init = initial_observation(dataset)
     if init is None:
@@ -611,14 +611,11 @@ def align_to_initial(
         "frames": n_read,
         "initial_points": len(Q),
     }
-    # no evidence, no move: a correction that does not raise the inlier fraction is noise (from
-    # the true poses it moved the soup can 2.8 mm at 0.757 -> 0.743, the YCB bowl 0.8 mm at
-    # 0.846 -> 0.825)
-    registered = fit >= config.align_min_fitness and dt <= config.initial_max_m
-    ok = registered and fit > fit_prior
+    # applied even where it does not raise the inlier fraction (``fitness_uncorrected``): the
+    # fraction is no judge of a round object's pose (the YCB soup can, tracked 2.0 mm / 0.9 deg
+    # off: 0.760 uncorrected, 0.745 after the correction that brings it to 0.4 mm / 0.3 deg)
+    ok = fit >= config.align_min_fitness and dt <= config.initial_max_m
     info["applied"] = bool(ok)
-    # the model lies on the initial observation, corrected or (no gain) as it was
-    info["registered"] = bool(registered)
     return (invert(T) if ok else None), info
 
 
@@ -872,7 +869,7 @@ class Tracker:
             C0, init_info = align_to_initial(dataset, masks, c, poses=out)
             if C0 is not None:
                 out = [X @ C0 for X in out]  # O becomes the initial observation's frame
-            if c.turn.enabled and init_info.get("registered"):
+            if C0 is not None and c.turn.enabled:
                 E, init_info["turn"] = _turn_to_initial(dataset, masks, out, c)
                 out = [X @ invert(E) for X in out]
         return TrackResult(out, method, slips, fitness, align_info, init_info)

@@ -206,13 +206,6 @@ def test_initial_observation_re_estimates_the_grasp_offset(
     X_WO_est = X_WG @ X_GO_est
     true = [invert(r.X_WG_array) @ src.gt_X_WO(i) for i, r in enumerate(src.records)]
     stage = (transform_points(X_WO_est, np.concatenate(P)), np.concatenate(C), X_WO_est)
-    # the scripted estimate is already right within 0.5 mm: the observation fits it as well as any
-    # correction, so none is applied ("no evidence, no move")
-    ds0 = ScanDataset(_linked_copy(scan_dir, tmp_path / "scan0", skip=(INITIAL_OBSERVATION,)))
-    write_initial_observation(ds0.root, *stage)
-    C0, info = align_to_initial(ds0, masks, TrackerConfig())
-    if C0 is None:
-        assert info["fitness"] <= info["fitness_uncorrected"]
     # closing the fingers pushed the object: the estimate is 3 mm off along the closing axis and
     # turned 1 degree about the approach; the stage cloud (made from the estimate's X_WO, i.e. in
     # the frame the object really had) brings it back
@@ -230,7 +223,7 @@ def test_initial_observation_re_estimates_the_grasp_offset(
     assert before > 2.5e-3
     write_initial_observation(ds.root, *stage)
     C0, info = align_to_initial(ds, masks, TrackerConfig())
-    assert C0 is not None and info["applied"] and info["fitness"] > info["fitness_uncorrected"]
+    assert C0 is not None and info["applied"] and info["fitness"] > info["fitness_uncorrected"] + 0.1
     err = np.array([pose_error(X_GO_push @ C0, t) for t in true])
     assert err[:, 0].mean() < 0.5e-3 and np.degrees(err[:, 1].mean()) < 0.3
     (ds.root / INITIAL_OBSERVATION).write_bytes(b"not an npz")
