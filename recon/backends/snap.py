@@ -35,6 +35,10 @@ class SnapConfig:
 
     enabled: bool = True
     """Snap the fused surface onto the observed points."""
+    thin_only: bool = True
+    """Only on thin-walled objects (:attr:`recon.backends.tsdf.TSDFConfig.thin_fraction`), which
+    the TSDF thickens. On every object the moved vertices can make the surface cross itself: the
+    console's e2e box reconstruction was refused by the asset stage ("mesh intersects itself")."""
     per_frame: int = 4000
     """Masked points taken from each fused frame."""
     neighbours: int = 128

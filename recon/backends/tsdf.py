@@ -288,7 +288,7 @@ class TSDFBackend:
         gi = np.ravel_multi_index((g[:, 0], g[:, 1], g[:, 2]), shape)
         observed = seen[gi] & (np.abs(field[gi]) < 0.999)
         snapped = 0
-        if c.snap.enabled:
+        if c.snap.enabled and (thin >= c.thin_fraction or not c.snap.thin_only):
             # skimage's normals point down the field's gradient (inward here): outward is -grad
             pts, views = observed_points(inputs, idx, c.snap.per_frame)
             verts, snapped = snap_mesh(verts, faces, -grad, observed, pts, views, c.snap)
