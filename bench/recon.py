@@ -23,7 +23,9 @@ capturing. Per object:
 - ``texture_rgb_error``: mean |RGB| difference (0-255) of the baked texture to the reference
   albedo; ``reference_vs_images_rgb_error`` the same of the albedo to the rendered frames
   (shading and noise: the floor a texture baked from images can reach);
-- ``watertight``; ``recon_wall_s`` (target <= 60 s) and ``wall_<stage>_s``;
+- ``watertight``; ``self_intersecting`` (triangles crossing beyond slivers, as the asset stage
+  refuses them: recon.inertia.self_intersection_area; ``self_intersection_pairs`` /
+  ``_area_fraction``); ``recon_wall_s`` (target <= 60 s) and ``wall_<stage>_s``;
 - ``initial_points`` / ``initial_alignment``: the stage observation the scripted capture
   recorded before the pick (``--no-initial``: none) and the correction it gave grasp 0's
   ``X_GO`` estimate; ``grasp_kind``: the scripted top grasp, or the rim grasp that held it;
@@ -52,6 +54,7 @@ from PIL import Image
 from bench.objects import object_sources
 from bench.report import write_results
 from recon.dataset import ScanDataset, read_initial_observation, read_matrix
+from recon.inertia import MINOR_INTERSECTION_AREA, self_intersection_area
 from recon.mesh import load_mesh
 from recon.metrics import MetricsConfig, evaluate
 from recon.pipeline import reconstruct
@@ -316,6 +319,12 @@ def score_dataset(
     if renders is not None:
         row["render"] = str(render_comparison(label, out, ref, scores["X_ref_recon"], row, renders))
     row["watertight"] = bool(res.report["watertight"])
+    # the asset stage refuses a mesh that crosses itself beyond slivers (recon.inertia): the
+    # watertight check alone let the surface snap's crossings through (session 5)
+    pairs, share = self_intersection_area(load_mesh(out / "mesh/mesh.ply"))
+    row["self_intersection_pairs"] = int(pairs)
+    row["self_intersection_area_fraction"] = float(share)
+    row["self_intersecting"] = bool(share >= MINOR_INTERSECTION_AREA)
     row["recon_wall_s"] = float(res.report["recon_wall_s"])
     row.update({f"wall_{k}_s": float(v) for k, v in res.report["stage_wall_s"].items()})
     return row
