@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robot.registry import Registry
+from robot.transforms import invert, transform_points
 
 Progress = Callable[[float, str], None]
 
@@ -70,6 +71,25 @@ class Backend(Protocol):
 
 BACKENDS: Registry[Backend] = Registry[Backend]("reconstruction backend")
 """Backends by name: ``BACKENDS.create("tsdf", **config_fields)``."""
+
+
+def frame_points_O(
+    inputs: FusionInput, i: int, per_frame: int, exclude_gripper: bool
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """About ``per_frame`` masked object points of frame ``i`` back-projected into O (m; gripper-mask
+    pixels dropped when ``exclude_gripper``), and ``X_OC`` of that frame (its camera's pose in O)."""
+    K = inputs.K
+    d, m = inputs.depth_m[i], inputs.object_masks[i] > 0
+    if exclude_gripper:
+        m &= inputs.gripper_masks[i] == 0
+    vs, us = np.nonzero(m & (d > 0))
+    X_OC = invert(inputs.X_CO[i])
+    if len(vs) == 0:
+        return np.zeros((0, 3)), X_OC
+    sel = slice(None, None, max(len(vs) // per_frame, 1))
+    z = d[vs[sel], us[sel]].astype(np.float64)
+    p_C = np.stack([(us[sel] - K[0, 2]) * z / K[0, 0], (vs[sel] - K[1, 2]) * z / K[1, 1], z], 1)
+    return transform_points(X_OC, p_C), X_OC
 
 
 @BACKENDS.register("tsdf", requires=("numpy", "skimage"))

@@ -23,8 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from recon.backends import FusionInput
-from robot.transforms import invert, transform_points
+from recon.backends import FusionInput, frame_points_O
 
 F64 = NDArray[np.float64]
 
@@ -59,21 +58,13 @@ class SnapConfig:
 def observed_points(inputs: FusionInput, idx: list[int], per_frame: int) -> tuple[F64, F64]:
     """About ``per_frame`` masked, non-gripper object points of each frame in ``idx`` (in O) and the
     unit direction from each toward its camera's centre (in O)."""
-    K = inputs.K
     pts, dirs = [], []
     for i in idx:
-        d, m = inputs.depth_m[i], (inputs.object_masks[i] > 0) & (inputs.gripper_masks[i] == 0)
-        vs, us = np.nonzero(m & (d > 0))
-        if len(vs) == 0:
-            continue
-        sel = slice(None, None, max(len(vs) // per_frame, 1))
-        z = d[vs[sel], us[sel]].astype(np.float64)
-        p_C = np.stack([(us[sel] - K[0, 2]) * z / K[0, 0], (vs[sel] - K[1, 2]) * z / K[1, 1], z], 1)
-        X_OC = invert(inputs.X_CO[i])
-        p = transform_points(X_OC, p_C)
-        v = X_OC[:3, 3] - p
-        pts.append(p)
-        dirs.append(v / np.linalg.norm(v, axis=1, keepdims=True))
+        p, X_OC = frame_points_O(inputs, i, per_frame, exclude_gripper=True)
+        if len(p):
+            v = X_OC[:3, 3] - p
+            pts.append(p)
+            dirs.append(v / np.linalg.norm(v, axis=1, keepdims=True))
     if not pts:
         return np.zeros((0, 3)), np.zeros((0, 3))
     return np.concatenate(pts), np.concatenate(dirs)

@@ -29,10 +29,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from recon.backends import BackendResult, FusionInput, Progress
+from recon.backends import BackendResult, FusionInput, Progress, frame_points_O
 from recon.backends.snap import SnapConfig, observed_points, snap_mesh, thin_wall_fraction
 from robot.errors import InvalidInputError
-from robot.transforms import invert, transform_points
 
 F64 = NDArray[np.float64]
 
@@ -151,19 +150,7 @@ def object_points_O(
     """About ``per_frame`` masked object points of each frame in ``idx``, in O (m), the largest
     5 mm-connected cluster of them; ``exclude_gripper`` also drops gripper-mask pixels. No point at
     all is an InvalidInputError (``who`` names the stage)."""
-    K = inputs.K
-    pts = []
-    for i in idx:
-        d, m = inputs.depth_m[i], inputs.object_masks[i] > 0
-        if exclude_gripper:
-            m &= inputs.gripper_masks[i] == 0
-        vs, us = np.nonzero(m & (d > 0))
-        if len(vs) == 0:
-            continue
-        sel = slice(None, None, max(len(vs) // per_frame, 1))
-        z = d[vs[sel], us[sel]].astype(np.float64)
-        p_C = np.stack([(us[sel] - K[0, 2]) * z / K[0, 0], (vs[sel] - K[1, 2]) * z / K[1, 1], z], 1)
-        pts.append(transform_points(invert(inputs.X_CO[i]), p_C))
+    pts = [p for p in (frame_points_O(inputs, i, per_frame, exclude_gripper)[0] for i in idx) if len(p)]
     if not pts:
         raise InvalidInputError(f"{who}: every object mask is empty (nothing to reconstruct)")
     return _largest_cluster(np.concatenate(pts), 0.005)
