@@ -84,7 +84,15 @@ class NeuralConfig:
     tv_points: int = 65536
     """Random grid points the TV term is evaluated at per iteration (0: the whole grid)."""
     init_density: float = 0.01
-    """Starting density per voxel (a faint fog, opacity ~1% per voxel)."""
+    """Density mode (``sdf_beta`` 0): starting density per voxel (a faint fog, opacity ~1% per voxel)."""
+    sdf_beta: float = 1.0
+    """SDF mode (VolSDF's density on the grid, :mod:`~recon.backends.neural_field`): the Laplace
+    scale in final voxels over which the density steps from 0 to ``1 / sdf_beta``; 0: density mode
+    (a free density grid, which without depth stays a fog spread over the object's depth)."""
+    lr_sdf: float = 0.2
+    """SDF mode: Adam learning rate of the signed distance (final voxels per step)."""
+    eikonal_weight: float = 0.01
+    """SDF mode: weight of the eikonal term (in place of the density's total variation)."""
     alpha_transparent: bool = True
     """Train non-object pixels as transparent against a random background (eq. 5.4, 5.5)."""
     exclude_gripper: bool = True
@@ -106,7 +114,7 @@ class NeuralConfig:
     prune_after: int = 200
     """First iteration that uses the occupancy grid."""
     mesh_level: float = 0.5
-    """Density per voxel of the extracted iso-surface (0.5: a voxel-long sample is 39% opaque).
+    """Density mode: density per voxel of the extracted iso-surface (SDF mode: ``s = 0``) (0.5: a voxel-long sample is 39% opaque).
     The trained density rises over ~2 voxels at the surface; on the synthetic sphere the 1.0
     level sat 0.76 mm (0.46 voxel) inside the truth, 0.5 at 0.10 mm."""
     carve_gripper_volume: bool = True
@@ -241,13 +249,23 @@ class NeuralBackend:
         X_OC = torch.as_tensor(
             np.stack([invert(inputs.X_CO[i]) for i in idx]), dtype=torch.float32, device=dev
         )
-        field = GridField(lo, hi, coarse, unit_m=vox, init_density=c.init_density, device=dev)
+        sdf = c.sdf_beta > 0
+        field = GridField(
+            lo,
+            hi,
+            coarse,
+            unit_m=vox,
+            init_density=c.init_density,
+            device=dev,
+            sdf_beta=c.sdf_beta if sdf else None,
+        )
+        lr_geom = c.lr_sdf if sdf else c.lr_density
         upsample_it = int(c.upsample_at * c.iterations) if coarse != fine else -1
 
         def make_opt() -> Any:
             return torch.optim.Adam(
                 [
-                    {"params": [field.density_raw], "lr": c.lr_density},
+                    {"params": [field.density_raw], "lr": lr_geom},
                     {"params": [field.colour_raw], "lr": c.lr_colour},
                 ],
                 betas=(0.9, 0.99),
@@ -281,7 +299,7 @@ class NeuralBackend:
             if it >= c.prune_after and (occ is None or it % c.prune_every == 0):
                 occ = field.occupancy(c.prune_density)
             decay = c.lr_final_factor ** (it / max(c.iterations - 1, 1))
-            for g, base in zip(opt.param_groups, (c.lr_density, c.lr_colour), strict=True):
+            for g, base in zip(opt.param_groups, (lr_geom, c.lr_colour), strict=True):
                 g["lr"] = base * decay
             pick = obj_pool[torch.randint(len(obj_pool), (n_obj,), device=dev, generator=gen)]
             if n_obj < B:
@@ -305,14 +323,15 @@ class NeuralBackend:
                     loss = loss + c.depth_weight * ((d_pred - d)[m].abs() / vox).mean()
             if c.distortion_weight > 0 and r.distortion is not None:
                 loss = loss + c.distortion_weight * r.distortion.mean()
-            if c.tv_density > 0:
-                loss = loss + c.tv_density * field.tv(c.tv_colour_ratio, c.tv_points, gen)
+            w_geom = c.eikonal_weight if sdf else c.tv_density
+            if w_geom > 0 or c.tv_density > 0:
+                reg_geom, reg_col = field.regularisers(c.tv_points, gen)
+                loss = loss + w_geom * reg_geom + c.tv_density * c.tv_colour_ratio * reg_col
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             if gmask is not None:
-                with torch.no_grad():
-                    field.density_raw[0, 0][gmask] = -10.0
+                field.carve(gmask)
             losses.append(float(loss.detach()))
             if it % 50 == 0:
                 report(0.9 * it / c.iterations, f"iteration {it}/{c.iterations}, loss {losses[-1]:.4f}")
@@ -359,6 +378,7 @@ class NeuralBackend:
             pts = field.grid_points().reshape(-1, 3).cpu().numpy().astype(np.float64)
         shape = dens.shape
         vox = field.unit_m
+        level = 0.5 / c.sdf_beta if c.sdf_beta > 0 else c.mesh_level  # SDF mode: the s = 0 surface
         lo = field.lo.cpu().numpy().astype(np.float64)
         carved = 0
         if c.carve_gripper_volume and inputs.gripper_volumes_O:
@@ -374,20 +394,18 @@ class NeuralBackend:
                 hidden &= ~grip.reshape(shape)
             t_lo, t_hi = object_box(inputs, idx, c.unseen_margin_m, 0.0, pct=0.05)
             hidden &= ((pts >= t_lo) & (pts <= t_hi)).all(1).reshape(shape)
-            unseen = int((hidden & (dens <= c.mesh_level)).sum())
-            dens[hidden] = np.maximum(dens[hidden], 2.0 * c.mesh_level)
-        occ = dens > c.mesh_level
+            unseen = int((hidden & (dens <= level)).sum())
+            dens[hidden] = np.maximum(dens[hidden], 2.0 * level)
+        occ = dens > level
         filled = 0
         if c.fill_cavities:
             full = ndimage.binary_fill_holes(occ)
             filled = int((full & ~occ).sum())
-            dens[full & ~occ] = 2.0 * c.mesh_level
+            dens[full & ~occ] = 2.0 * level
         vol = np.pad(dens, 1, constant_values=0.0)
-        if vol.max() <= c.mesh_level:
+        if vol.max() <= level:
             raise InvalidInputError("neural: the trained field holds no surface (check masks and poses)")
-        verts, faces, _, _ = marching_cubes(
-            vol, level=c.mesh_level, spacing=(vox, vox, vox), allow_degenerate=True
-        )
+        verts, faces, _, _ = marching_cubes(vol, level=level, spacing=(vox, vox, vox), allow_degenerate=True)
         verts = np.asarray(verts, np.float64) - vox + lo
         with torch.no_grad():
             p = torch.as_tensor(verts, dtype=torch.float32, device=field.lo.device)

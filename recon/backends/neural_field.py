@@ -14,6 +14,13 @@ rays costs one gather.
   the texture stage bakes the final colours from the images anyway).
 - The grid starts as a faint uniform fog (``init_density`` per voxel, as a NeRF field starts):
   nothing but the loss removes it, which is what the ablation's variant (i) shows.
+- SDF mode (``sdf_beta`` set, VolSDF's density on a grid): the raw grid is a signed distance
+  ``s`` in final voxels (positive outside) and ``sigma = Psi_beta(-s) / beta`` with ``Psi_beta``
+  the CDF of a zero-mean Laplace distribution of scale ``beta`` voxels: ``1 / beta`` inside, 0
+  outside, ``0.5 / beta`` on ``s = 0``. A field of this form cannot hold a thin fog spread over
+  the object's depth: it has a surface from the first step. It starts as the ellipsoid inscribed
+  in the box (NeuS/VolSDF start from a sphere); the eikonal term (:meth:`GridField.regularisers`)
+  keeps ``s`` a distance, so the density steps up over ~``beta`` everywhere on the surface.
 
 Coarse to fine: :meth:`GridField.upsample` resamples the parameters to a finer grid
 (the optimiser is rebuilt by the caller). Units: metres.
@@ -50,14 +57,21 @@ class GridField(torch.nn.Module):
         unit_m: float,
         init_density: float = 0.01,
         device: str | torch.device = "cpu",
+        sdf_beta: float | None = None,
     ) -> None:
         super().__init__()
         self.register_buffer("lo", torch.as_tensor(np.asarray(lo), dtype=torch.float32, device=device))
         self.register_buffer("hi", torch.as_tensor(np.asarray(hi), dtype=torch.float32, device=device))
         self.unit_m = float(unit_m)
-        self.density_raw = torch.nn.Parameter(
-            torch.full((1, 1, *shape), inverse_softplus(init_density), dtype=torch.float32, device=device)
-        )
+        self.sdf_beta = sdf_beta
+        """None: density mode (``softplus(raw)``); else the Laplace scale (voxels) of SDF mode."""
+        if sdf_beta is None:
+            raw = torch.full(
+                (1, 1, *shape), inverse_softplus(init_density), dtype=torch.float32, device=device
+            )
+        else:
+            raw = self._ellipsoid_sdf(shape).to(device)[None, None]
+        self.density_raw = torch.nn.Parameter(raw)
         self.colour_raw = torch.nn.Parameter(torch.zeros((1, 3, *shape), dtype=torch.float32, device=device))
 
     @property
@@ -65,6 +79,28 @@ class GridField(torch.nn.Module):
         """Grid points along x, y, z."""
         s = self.density_raw.shape[2:]
         return (int(s[0]), int(s[1]), int(s[2]))
+
+    def _ellipsoid_sdf(self, shape: tuple[int, int, int]) -> torch.Tensor:
+        """Approximate signed distance (final voxels, positive outside) of the ellipsoid inscribed
+        in the box, at the grid points of a ``shape`` grid: ``(|q| - 1) * min(radii)`` with ``q`` the
+        point in the ellipsoid's unit coordinates (exact on the shortest axis; the eikonal term
+        straightens the rest)."""
+        lo, hi = self.lo.cpu().double(), self.hi.cpu().double()
+        axes = [
+            torch.linspace(float(lo[i]), float(hi[i]), n, dtype=torch.float64) for i, n in enumerate(shape)
+        ]
+        p = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1)
+        r = (hi - lo) / 2
+        q = ((p - (lo + hi) / 2) / r).norm(dim=-1)
+        return ((q - 1.0) * float(r.min()) / self.unit_m).float()
+
+    def activate(self, raw: torch.Tensor) -> torch.Tensor:
+        """Density per voxel from raw grid values (density or SDF mode, see the module docstring)."""
+        if self.sdf_beta is None:
+            return F.softplus(raw)
+        b = self.sdf_beta
+        e = 0.5 * torch.exp(-raw.abs() / b)
+        return torch.where(raw > 0, e, 1.0 - e) / b
 
     @property
     def spacing(self) -> float:
@@ -80,7 +116,7 @@ class GridField(torch.nn.Module):
     def query_density(self, p: torch.Tensor) -> torch.Tensor:
         """Density per voxel (N,) at points (N, 3) in O."""
         v = F.grid_sample(self.density_raw, self._normalise(p), mode="bilinear", align_corners=True)
-        return F.softplus(v.reshape(-1))
+        return self.activate(v.reshape(-1))
 
     def query_colour(self, p: torch.Tensor) -> torch.Tensor:
         """RGB in [0, 1] (N, 3) at points (N, 3) in O."""
@@ -93,14 +129,25 @@ class GridField(torch.nn.Module):
 
     def density(self) -> torch.Tensor:
         """Density per voxel at the grid points, (Nx, Ny, Nz)."""
-        return F.softplus(self.density_raw[0, 0])
+        return self.activate(self.density_raw[0, 0])
 
-    def tv(
-        self, colour_weight: float = 0.1, n: int = 0, generator: torch.Generator | None = None
-    ) -> torch.Tensor:
-        """Total variation: the mean squared difference of the raw density to its +x, +y, +z
-        neighbours, plus ``colour_weight`` times that of the raw colour; over ``n`` random
-        grid points (0: all of them, which costs a pass over the whole grid)."""
+    @torch.no_grad()
+    def carve(self, mask: torch.Tensor) -> None:
+        """Empty the grid points of the boolean (Nx, Ny, Nz) ``mask`` (known free space)."""
+        raw = self.density_raw[0, 0]
+        if self.sdf_beta is None:
+            raw[mask] = -10.0
+        else:  # outside, at least ``20 beta``: density below 1e-9 / beta
+            raw[mask] = raw[mask].clamp(min=20.0 * self.sdf_beta)
+
+    def regularisers(
+        self, n: int = 0, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(density term, colour term)`` over ``n`` random grid points (0: all of them, which costs a
+        pass over the whole grid). Colour: the total variation, the mean squared difference of the
+        raw colour to its +x, +y, +z neighbours. Density mode: the same total variation of the raw
+        density; SDF mode: the eikonal term ``(|grad s| - 1)^2`` (forward differences, ``s`` per
+        final voxel), which keeps ``s`` a distance (a total variation would flatten it into a fog)."""
         sx, sy, sz = self.shape
         d = self.density_raw.reshape(-1)
         c = self.colour_raw.reshape(3, -1)
@@ -110,12 +157,16 @@ class GridField(torch.nn.Module):
             i = torch.randint((sx - 1) * (sy - 1) * (sz - 1), (n,), device=d.device, generator=generator)
         x, r = i // ((sy - 1) * (sz - 1)), i % ((sy - 1) * (sz - 1))
         flat = (x * sy + r // (sz - 1)) * sz + r % (sz - 1)
-        out = d.new_zeros(())
+        colour = d.new_zeros(())
+        diffs = []
         for off in (sy * sz, sz, 1):
-            out = out + ((d[flat + off] - d[flat]) ** 2).mean()
-            if colour_weight > 0:
-                out = out + colour_weight * ((c[:, flat + off] - c[:, flat]) ** 2).mean()
-        return out
+            diffs.append(d[flat + off] - d[flat])
+            colour = colour + ((c[:, flat + off] - c[:, flat]) ** 2).mean()
+        if self.sdf_beta is None:
+            return torch.stack([(g**2).mean() for g in diffs]).sum(), colour
+        step = self.spacing / self.unit_m  # grid spacing in final voxels
+        grad = torch.stack(diffs, -1) / step
+        return ((grad.norm(dim=-1) - 1.0) ** 2).mean(), colour
 
     @torch.no_grad()
     def upsample(self, shape: tuple[int, int, int]) -> None:
