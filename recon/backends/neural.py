@@ -19,10 +19,13 @@ scene. The recipe, each part a switch of :class:`NeuralConfig`:
 4. ``depth_weight`` > 0: an L1 loss between the rendered and the measured depth on
    object pixels.
 
-Training: Adam on the grids, coarse to fine, total variation on the density, rays sampled
-inside the object's box (from the masked depth points in O) and only in cells the
-occupancy grid keeps. The surface is the ``mesh_level`` iso-surface of the density
-(marching cubes, padded with empty space, so it is closed), with the gripper's own
+The field (``sdf_beta`` > 0, the default) is a signed distance grid with VolSDF's Laplace
+density, so it holds a surface from the first step (a free density grid, ``sdf_beta`` 0,
+stays a fog spread over the object's depth without depth supervision). Training: Adam on the
+grids, coarse to fine, the eikonal term on the distance (density mode: total variation on the
+density), rays sampled inside the object's box (from the masked depth points in O) and only in
+cells the occupancy grid keeps. The surface is the ``s = 0`` surface (density mode: the
+``mesh_level`` iso-surface of the density; marching cubes, padded with empty space, so it is closed), with the gripper's own
 volume emptied, space no camera ray sees counted as inside (as the TSDF path does) and
 enclosed cavities filled. Runs on CUDA when available, with no change.
 """
@@ -72,9 +75,10 @@ class NeuralConfig:
     lr_final_factor: float = 0.1
     """Learning rates decay exponentially to this factor at the last iteration."""
     tv_density: float = 0.01
-    """Weight of the density's total variation (on the raw density). Without depth supervision
-    0.01 holds the field to a soft fog (99.9 % of the grid below 1.1 per voxel on the cracker box's
-    (iii)), so ``bench.neural_ablation`` runs all variants at 0.001 (docs/neural.md)."""
+    """Weight of the colour's total variation (times ``tv_colour_ratio``) and, in density mode, of the
+    density's (on the raw density). In density mode without depth supervision 0.01 held the field
+    to a soft fog (99.9 % of the grid below 1.1 per voxel on the cracker box's (iii)), so
+    ``bench.neural_ablation`` runs all variants at 0.001 (docs/neural.md)."""
     tv_colour_ratio: float = 0.1
     """Colour TV weight relative to the density's."""
     distortion_weight: float = 0.002
@@ -82,7 +86,7 @@ class NeuralConfig:
     weight at one point, so the field forms a surface instead of a diffuse fog (without depth
     supervision the fog stays below any fixed mesh level). 0: off."""
     tv_points: int = 65536
-    """Random grid points the TV term is evaluated at per iteration (0: the whole grid)."""
+    """Random grid points the TV and eikonal terms are evaluated at per iteration (0: the whole grid)."""
     init_density: float = 0.01
     """Density mode (``sdf_beta`` 0): starting density per voxel (a faint fog, opacity ~1% per voxel)."""
     sdf_beta: float = 1.0
@@ -114,8 +118,8 @@ class NeuralConfig:
     prune_after: int = 200
     """First iteration that uses the occupancy grid."""
     mesh_level: float = 0.5
-    """Density mode: density per voxel of the extracted iso-surface (SDF mode: ``s = 0``) (0.5: a voxel-long sample is 39% opaque).
-    The trained density rises over ~2 voxels at the surface; on the synthetic sphere the 1.0
+    """Density mode: density per voxel of the extracted iso-surface (0.5: a voxel-long sample is 39%
+    opaque); SDF mode extracts ``s = 0`` (density ``0.5 / sdf_beta``). In density mode the trained density rises over ~2 voxels at the surface; on the synthetic sphere the 1.0
     level sat 0.76 mm (0.46 voxel) inside the truth, 0.5 at 0.10 mm."""
     carve_gripper_volume: bool = True
     """Keep the gripper's own volume (known from kinematics) empty while training and when
