@@ -342,7 +342,8 @@ def main(argv: list[str] | None = None) -> None:
         "--tv-density",
         type=float,
         default=0.001,
-        help="density TV weight of every variant (the backend's default 0.01 keeps (i)-(iii) a soft fog)",
+        help="TV weight of every variant: the colour's and, in density mode (sdf_beta 0), the density's"
+        " (there the backend's default 0.01 kept (i)-(iii) a soft fog)",
     )
     ap.add_argument(
         "--masks",
