@@ -346,6 +346,13 @@ def main(argv: list[str] | None = None) -> None:
         " (there the backend's default 0.01 kept (i)-(iii) a soft fog)",
     )
     ap.add_argument(
+        "--sdf-beta",
+        type=float,
+        default=NeuralConfig.sdf_beta,
+        help="the field of every variant: 0 a density grid (the backend's default), > 0 a signed distance"
+        " grid with VolSDF's density at this Laplace scale (voxels)",
+    )
+    ap.add_argument(
         "--masks",
         choices=("pipeline", "truth"),
         default="pipeline",
@@ -371,6 +378,7 @@ def main(argv: list[str] | None = None) -> None:
         rays_per_batch=args.rays,
         max_train_s=args.max_train_s,
         tv_density=args.tv_density,
+        sdf_beta=args.sdf_beta,
     )
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="bench_neural_") as tmp:

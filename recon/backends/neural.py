@@ -19,9 +19,9 @@ scene. The recipe, each part a switch of :class:`NeuralConfig`:
 4. ``depth_weight`` > 0: an L1 loss between the rendered and the measured depth on
    object pixels.
 
-The field (``sdf_beta`` > 0, the default) is a signed distance grid with VolSDF's Laplace
-density, so it holds a surface from the first step (a free density grid, ``sdf_beta`` 0,
-stays a fog spread over the object's depth without depth supervision). Training: Adam on the
+The field is a free density grid (``sdf_beta`` 0, the default), or with ``sdf_beta`` > 0 a signed
+distance grid with VolSDF's Laplace density, which holds a surface from the first step (the
+density grid stays a fog spread over the object's depth without depth supervision). Training: Adam on the
 grids, coarse to fine, the eikonal term on the distance (density mode: total variation on the
 density), rays sampled inside the object's box (from the masked depth points in O) and only in
 cells the occupancy grid keeps. The surface is the ``s = 0`` surface (density mode: the
@@ -89,10 +89,13 @@ class NeuralConfig:
     """Random grid points the TV and eikonal terms are evaluated at per iteration (0: the whole grid)."""
     init_density: float = 0.01
     """Density mode (``sdf_beta`` 0): starting density per voxel (a faint fog, opacity ~1% per voxel)."""
-    sdf_beta: float = 1.0
+    sdf_beta: float = 0.0
     """SDF mode (VolSDF's density on the grid, :mod:`~recon.backends.neural_field`): the Laplace
-    scale in final voxels over which the density steps from 0 to ``1 / sdf_beta``; 0: density mode
-    (a free density grid, which without depth stays a fog spread over the object's depth)."""
+    scale in final voxels over which the density steps from 0 to ``1 / sdf_beta``; 0 (the default):
+    density mode (a free density grid, which without depth stays a fog spread over the object's
+    depth). SDF mode gives (i)-(iii) of the ablation a real surface (cracker box Chamfer 5.4 -> 4.3
+    mm) but (iv), the variant with depth that a user runs, got worse (0.89 -> 1.01 mm; soup can 0.74
+    -> 0.93), so it is opt-in (session 6)."""
     lr_sdf: float = 0.2
     """SDF mode: Adam learning rate of the signed distance (final voxels per step)."""
     eikonal_weight: float = 0.01

@@ -95,7 +95,8 @@ def test_neural_is_registered() -> None:
     assert b.config.alpha_transparent and b.config.exclude_gripper and b.config.depth_weight > 0
 
 
-def test_sphere_behind_fake_gripper_trains_fast_and_closed_within_2mm() -> None:
+@pytest.mark.parametrize("sdf_beta", [0.0, 1.0], ids=["density", "sdf"])
+def test_sphere_behind_fake_gripper_trains_fast_and_closed_within_2mm(sdf_beta: float) -> None:
     from scipy.spatial import cKDTree
     from trimesh.sample import sample_surface
 
@@ -112,6 +113,7 @@ def test_sphere_behind_fake_gripper_trains_fast_and_closed_within_2mm() -> None:
         gripper_dilate_px=1,
         device="cpu",
         threads=1,
+        sdf_beta=sdf_beta,
     )
     res = backend.reconstruct(scene)
     # an iteration budget (no wall-clock cap), so the result does not depend on the load;
