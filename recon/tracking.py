@@ -160,6 +160,15 @@ class TrackerConfig:
     initial_polish_m: tuple[float, ...] = (0.004, 0.003, 0.002)
     """After the initial alignment, a robust (Tukey) point-to-plane refinement at these distances
     (m; empty: none), kept unless its inlier fraction drops by more than 0.01."""
+    initial_tight_m: tuple[float, ...] = (0.004, 0.003, 0.002, 0.0015, 0.001)
+    """Last step of the initial alignment: robust (Tukey) point-to-plane ICP at these
+    correspondence distances (m; empty: none) on clouds thinned to ``initial_tight_voxel_m``,
+    kept unless fewer source points lie within ``initial_tight_voxel_m`` of the observation.
+    The inlier fraction at 1.5 coarse voxels (3.75 mm) cannot tell a 2.5 mm error from the truth:
+    the mug held by a side grasp was registered 2.5 mm / 1.0 degree off at 0.389 against 0.40 at
+    the truth, where 14 % against 36 % of its points lie within 1 mm."""
+    initial_tight_voxel_m: float = 0.001
+    """Voxel size (m) of the clouds of the tight step, and its inlier distance."""
     initial_max_m: float = 0.08
     """Largest correction (m) accepted from the initial observation (a larger one is a failure):
     a bowl held by its rim swings 30 degrees and 50 mm about the fingers when lifted."""
@@ -600,6 +609,11 @@ def align_to_initial(
         )
         if after >= before - 0.01:
             T, how = T_p, how + "+polish"
+    tight: dict[str, Any] = {}
+    if config.initial_tight_m:
+        T, tight = _tight_refine(P, Cc, Q, Qc, T, config)
+        if tight["applied"]:
+            how += "+tight"
     dt, da = pose_error(T, np.eye(4))
     info: dict[str, Any] = {
         "grasp": g,
@@ -611,12 +625,49 @@ def align_to_initial(
         "frames": n_read,
         "initial_points": len(Q),
     }
+    if tight:
+        info["tight"] = tight
     # applied even where it does not raise the inlier fraction (``fitness_uncorrected``): the
     # fraction is no judge of a round object's pose (the YCB soup can, tracked 2.0 mm / 0.9 deg
     # off: 0.760 uncorrected, 0.745 after the correction that brings it to 0.4 mm / 0.3 deg)
     ok = fit >= config.align_min_fitness and dt <= config.initial_max_m
     info["applied"] = bool(ok)
     return (invert(T) if ok else None), info
+
+
+def _tight_refine(
+    P: F64, Pc: NDArray[np.uint8], Q: F64, Qc: NDArray[np.uint8], T0: F64, config: TrackerConfig
+) -> tuple[F64, dict[str, Any]]:
+    """The initial alignment's tight step (``TrackerConfig.initial_tight_m``): returns ``T``
+    (``T0`` where the step is refused) and what it did (the share of ``P``'s points within one
+    tight voxel of ``Q`` before and after, and the move)."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    reg = o3d.pipelines.registration
+    v = config.initial_tight_voxel_m
+    src, tgt = _cloud(P, Pc, v, None), _cloud(Q, Qc, v, 3 * v)
+    sp = np.asarray(src.points)
+    tree = cKDTree(np.asarray(tgt.points))
+
+    def near(T: F64) -> float:
+        return float(np.isfinite(tree.query(transform_points(T, sp), distance_upper_bound=v)[0]).mean())
+
+    T = T0
+    for d in config.initial_tight_m:
+        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=d / 2))
+        res = reg.registration_icp(src, tgt, d, T, est, reg.ICPConvergenceCriteria(max_iteration=50))
+        T = np.asarray(res.transformation)
+    before, after = near(T0), near(T)
+    dt, da = pose_error(T, T0)
+    info = {
+        "near_before": before,
+        "near_after": after,
+        "move_mm": dt * 1e3,
+        "move_deg": float(np.degrees(da)),
+        "applied": bool(after >= before),
+    }
+    return (T if info["applied"] else T0), info
 
 
 def _smooth_corrections(
