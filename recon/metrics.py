@@ -44,6 +44,12 @@ class MetricsConfig:
     """Sampling seed."""
 
 
+REFINED_CANDIDATES = 3
+"""Coarse alignment candidates (best first) that :func:`align` refines to the end."""
+FINAL_ICP_M = 0.0015
+"""Correspondence distance (m) of :func:`align`'s last ICP stage."""
+
+
 def _sample(mesh: trimesh.Trimesh, n: int, seed: int) -> tuple[F64, F64, NDArray[np.int64]]:
     pts, fidx = trimesh.sample.sample_surface(mesh, n, seed=seed)
     return np.asarray(pts), np.asarray(mesh.face_normals)[fidx], np.asarray(fidx)
@@ -84,18 +90,26 @@ def align(recon: trimesh.Trimesh, reference: trimesh.Trimesh, seed: int = 0) -> 
     dst, dst_n, _ = _sample(reference, 20000, seed + 1)
     cs, cd = src.mean(0), dst.mean(0)
     size = float(np.linalg.norm(reference.extents))
-    best, best_X = np.inf, np.eye(4)
+    coarse = []
     for R in _candidate_rotations(src, dst):
         X0 = np.eye(4)
         X0[:3, :3] = R
         X0[:3, 3] = cd - R @ cs
-        X, score = _icp(src, dst, dst_n, X0, 0.05 * size, 15)
+        coarse.append(_icp(src, dst, dst_n, X0, 0.05 * size, 15))
+    coarse.sort(key=lambda c: c[1])
+    # the best few coarse candidates are refined down to FINAL_ICP_M and the best fit at that
+    # distance wins: stopped at 3 mm, the YCB soup can's alignment stayed in a local minimum
+    # 0.1 mm off in Chamfer and 0.11 in F1@1 (0.735 against 0.845), depending on which frame
+    # the reconstruction came in
+    fine, _, _ = _sample(recon, 30000, seed + 2)
+    best, best_X = np.inf, coarse[0][0]
+    for X, _ in coarse[:REFINED_CANDIDATES]:
+        X, _ = _icp(fine, dst, dst_n, X, 0.01 * size, 50)
+        for d in (0.003, FINAL_ICP_M):
+            X, score = _icp(fine, dst, dst_n, X, d, 50)
         if score < best:
             best, best_X = score, X
-    fine, _, _ = _sample(recon, 30000, seed + 2)
-    X, _ = _icp(fine, dst, dst_n, best_X, 0.01 * size, 50)
-    X, _ = _icp(fine, dst, dst_n, X, 0.003, 50)
-    return X
+    return best_X
 
 
 def volume_iou(a: trimesh.Trimesh, b: trimesh.Trimesh) -> float | None:
