@@ -75,6 +75,12 @@ class TurnConfig:
     tracked model's turn to the initial observation (:func:`align_turn`). Off: on the bottle and the
     generated bowl it took the raw rotation from 0.49 / 0.55 to 0.25 / 0.23 degrees, but on the
     YCB soup can it smeared the surface (seen F1@1 0.97 -> 0.85) and the YCB bowl's (F1@1 0.80 -> 0.77)."""
+    creep: bool = False
+    """Smooth the keyframes' turns as one steady creep per grasp (a straight line over the
+    keyframes' order, fitted with Tukey weights) instead of the running median: an object held
+    by a rim or a cap turns slowly and steadily in the fingers (the YCB bowl: -0.8 to +0.6
+    degrees, linear over the scan), and one rate per grasp cannot follow the colour noise of
+    single keyframes."""
     search_deg: float = 6.0
     """Turns searched (degrees either way) when the tracked model meets the initial observation."""
     search_step_deg: float = 0.25
@@ -218,11 +224,40 @@ def refine_turns(
                 if abs(ds) < 1e-5:
                     break
             new[i] = si
-        sm = _median_smooth(new[:, None], segments, cfg.smooth_window)[:, 0]
+        sm = (
+            _steady_creep(new, segments, use)
+            if cfg.creep
+            else _median_smooth(new[:, None], segments, cfg.smooth_window)[:, 0]
+        )
         s = sm - sm[use].mean()
     out = [invert(_motion(s[i], omega, v) @ M0[i]) for i in range(k)]
     info.update({"applied": 1.0, "turn_std_deg": float(np.degrees(s[use].std()))})
     return out, info
+
+
+def _steady_creep(s: F64, segments: Sequence[int], use: Sequence[int]) -> F64:
+    """Per segment, the straight line through the turns ``s`` (rad) of the keyframes ``use`` over
+    their order, by least squares reweighted with Tukey weights (cut at 3 robust deviations);
+    keyframes of a segment with fewer than 3 used ones keep their value."""
+    out = s.copy()
+    seg = np.asarray(segments)
+    used = np.zeros(len(s), bool)
+    used[list(use)] = True
+    for g in np.unique(seg):
+        idx = np.flatnonzero(seg == g)
+        ok = idx[used[idx]]
+        if len(ok) < 3:
+            continue
+        t = np.searchsorted(idx, ok).astype(np.float64)
+        A = np.stack([np.ones_like(t), t], 1)
+        w = np.ones(len(ok))
+        for _ in range(5):
+            coef = np.linalg.lstsq(A * w[:, None], s[ok] * w, rcond=None)[0]
+            r = s[ok] - A @ coef
+            c = 3.0 * 1.4826 * max(float(np.median(np.abs(r - np.median(r)))), 1e-6)
+            w = np.clip(1.0 - (r / c) ** 2, 0.0, None) ** 2
+        out[idx] = coef[0] + coef[1] * np.arange(len(idx))
+    return out
 
 
 def align_turn(

@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
-from recon.color_refine import TurnConfig, align_turn, free_direction, refine_turns, tangent_gradients
+from recon.color_refine import (
+    TurnConfig,
+    _steady_creep,
+    align_turn,
+    free_direction,
+    refine_turns,
+    tangent_gradients,
+)
 from robot.transforms import invert, transform_points
 
 
@@ -48,7 +56,8 @@ def test_tangent_gradients_match_the_texture() -> None:
     assert np.abs(np.einsum("ij,ij->i", g, N)).max() < 1e-6
 
 
-def test_refine_turns_follows_a_slow_turn_in_the_hand() -> None:
+@pytest.mark.parametrize("creep", [False, True])
+def test_refine_turns_follows_a_slow_turn_in_the_hand(creep: bool) -> None:
     rng = np.random.default_rng(2)
     P, N, inten = _cylinder(rng)
     k = 36
@@ -64,7 +73,7 @@ def test_refine_turns_follows_a_slow_turn_in_the_hand() -> None:
         truth.append(X)
         pts.append(transform_points(X, P[seen]) + rng.normal(0, 2e-4, (int(seen.sum()), 3)))
         cols.append(_rgb(inten[seen] + rng.normal(0, 0.02, int(seen.sum()))))
-    out, info = refine_turns(priors, pts, cols, [0] * k, TurnConfig())
+    out, info = refine_turns(priors, pts, cols, [0] * k, TurnConfig(creep=creep))
     assert info["applied"] == 1.0
 
     def turns(X: list[np.ndarray]) -> np.ndarray:
@@ -78,7 +87,20 @@ def test_refine_turns_follows_a_slow_turn_in_the_hand() -> None:
 
     before, after = np.abs(turns(priors)).mean(), np.abs(turns(out)).mean()
     assert before > 0.35
-    assert after < 0.4 * before, (before, after)
+    assert after < (0.2 if creep else 0.4) * before, (before, after)
+
+
+def test_steady_creep_is_one_line_per_grasp_through_outliers() -> None:
+    rng = np.random.default_rng(4)
+    t = np.arange(60.0)
+    seg = np.repeat([0, 1], 30)
+    line = np.where(seg == 0, 0.001 + 2e-4 * t, -0.003 - 1e-4 * (t - 30))
+    s = line + rng.normal(0, 2e-4, 60)
+    s[[5, 17, 44]] += [0.02, -0.03, 0.025]  # keyframes whose colour match failed
+    use = [i for i in range(60) if i != 50]
+    fit = _steady_creep(s, seg, use)
+    assert np.abs(fit - line).max() < 2e-4
+    assert np.all(np.abs(np.diff(np.diff(fit[:30]))) < 1e-12)  # straight within a grasp
 
 
 def test_refine_turns_leaves_a_constrained_object_alone() -> None:
