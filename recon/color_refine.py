@@ -15,10 +15,11 @@ estimates one scalar per keyframe, its motion along that direction, a few times 
 2. per keyframe, robust Gauss-Newton on the intensity residual of its points against the
    model's linearised intensity (Park et al.'s coloured ICP, one unknown, a brightness offset
    removed per keyframe since the shading changes as the object turns under the lights);
-3. median-filter the scalars over neighbouring keyframes of the same grasp, and remove their
+3. fit one steady creep per grasp (a line over the keyframes' order, ``TurnConfig.creep``; else
+   median-filter the scalars over neighbouring keyframes of the same grasp), and remove their
    mean (the model's own turn is a gauge the initial observation fixes afterwards).
 
-With ``TurnConfig.keyframes`` (off by default: it smeared the YCB soup can's surface) the tracker
+With ``TurnConfig.keyframes`` (on by default) the tracker
 (:mod:`recon.tracking`) runs it and re-fits the turned keyframes geometrically (the axis is the
 model's estimate: a turn about a slightly wrong one tilts them; the refinement's anchor keeps the
 turn). Always, after the initial alignment, :func:`align_turn` matches the tracked model's turn to
@@ -70,12 +71,15 @@ class TurnConfig:
     """Median filter over this many consecutive keyframes of one grasp."""
     max_points: int = 1500
     """At most about this many points per keyframe."""
-    keyframes: bool = False
+    keyframes: bool = True
     """Also refine each keyframe's turn (:func:`refine_turns`, then a geometric re-fit), not only the
-    tracked model's turn to the initial observation (:func:`align_turn`). Off: on the bottle and the
-    generated bowl it took the raw rotation from 0.49 / 0.55 to 0.25 / 0.23 degrees, but on the
-    YCB soup can it smeared the surface (seen F1@1 0.97 -> 0.85) and the YCB bowl's (F1@1 0.80 -> 0.77)."""
-    creep: bool = False
+    tracked model's turn to the initial observation (:func:`align_turn`). With the running median
+    (``creep`` off) it took the bottle's and the generated bowl's raw rotation from 0.49 / 0.55 to
+    0.25 / 0.23 degrees but smeared the YCB soup can's surface (seen F1@1 0.97 -> 0.85); with one
+    steady creep per grasp (``creep``, session 6): bottle 0.34 -> 0.16, generated bowl 0.52 -> 0.16,
+    YCB bowl 0.52 -> 0.21 degrees, and the soup can's surface unchanged (seen F1@1 0.973 -> 0.975;
+    same scans and masks)."""
+    creep: bool = True
     """Smooth the keyframes' turns as one steady creep per grasp (a straight line over the
     keyframes' order, fitted with Tukey weights) instead of the running median: an object held
     by a rim or a cap turns slowly and steadily in the fingers (the YCB bowl: -0.8 to +0.6
