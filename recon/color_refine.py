@@ -15,10 +15,11 @@ estimates one scalar per keyframe, its motion along that direction, a few times 
 2. per keyframe, robust Gauss-Newton on the intensity residual of its points against the
    model's linearised intensity (Park et al.'s coloured ICP, one unknown, a brightness offset
    removed per keyframe since the shading changes as the object turns under the lights);
-3. median-filter the scalars over neighbouring keyframes of the same grasp, and remove their
+3. fit one steady creep per grasp (a line over the keyframes' order, ``TurnConfig.creep``; else
+   median-filter the scalars over neighbouring keyframes of the same grasp), and remove their
    mean (the model's own turn is a gauge the initial observation fixes afterwards).
 
-With ``TurnConfig.keyframes`` (off by default: it smeared the YCB soup can's surface) the tracker
+With ``TurnConfig.keyframes`` (on by default) the tracker
 (:mod:`recon.tracking`) runs it and re-fits the turned keyframes geometrically (the axis is the
 model's estimate: a turn about a slightly wrong one tilts them; the refinement's anchor keeps the
 turn). Always, after the initial alignment, :func:`align_turn` matches the tracked model's turn to
@@ -70,11 +71,20 @@ class TurnConfig:
     """Median filter over this many consecutive keyframes of one grasp."""
     max_points: int = 1500
     """At most about this many points per keyframe."""
-    keyframes: bool = False
+    keyframes: bool = True
     """Also refine each keyframe's turn (:func:`refine_turns`, then a geometric re-fit), not only the
-    tracked model's turn to the initial observation (:func:`align_turn`). Off: on the bottle and the
-    generated bowl it took the raw rotation from 0.49 / 0.55 to 0.25 / 0.23 degrees, but on the
-    YCB soup can it smeared the surface (seen F1@1 0.97 -> 0.85) and the YCB bowl's (F1@1 0.80 -> 0.77)."""
+    tracked model's turn to the initial observation (:func:`align_turn`). With the running median
+    (``creep`` off) it took the bottle's and the generated bowl's raw rotation from 0.49 / 0.55 to
+    0.25 / 0.23 degrees but smeared the YCB soup can's surface (seen F1@1 0.97 -> 0.85); with one
+    steady creep per grasp (``creep``, session 6): bottle 0.34 -> 0.16, generated bowl 0.52 -> 0.16,
+    YCB bowl 0.52 -> 0.21 degrees, and the soup can's surface unchanged (seen F1@1 0.973 -> 0.975;
+    same scans and masks)."""
+    creep: bool = True
+    """Smooth the keyframes' turns as one steady creep per grasp (a straight line over the
+    keyframes' order, fitted with Tukey weights) instead of the running median: an object held
+    by a rim or a cap turns slowly and steadily in the fingers (the YCB bowl: -0.8 to +0.6
+    degrees, linear over the scan), and one rate per grasp cannot follow the colour noise of
+    single keyframes."""
     search_deg: float = 6.0
     """Turns searched (degrees either way) when the tracked model meets the initial observation."""
     search_step_deg: float = 0.25
@@ -218,11 +228,40 @@ def refine_turns(
                 if abs(ds) < 1e-5:
                     break
             new[i] = si
-        sm = _median_smooth(new[:, None], segments, cfg.smooth_window)[:, 0]
+        sm = (
+            _steady_creep(new, segments, use)
+            if cfg.creep
+            else _median_smooth(new[:, None], segments, cfg.smooth_window)[:, 0]
+        )
         s = sm - sm[use].mean()
     out = [invert(_motion(s[i], omega, v) @ M0[i]) for i in range(k)]
     info.update({"applied": 1.0, "turn_std_deg": float(np.degrees(s[use].std()))})
     return out, info
+
+
+def _steady_creep(s: F64, segments: Sequence[int], use: Sequence[int]) -> F64:
+    """Per segment, the straight line through the turns ``s`` (rad) of the keyframes ``use`` over
+    their order, by least squares reweighted with Tukey weights (cut at 3 robust deviations);
+    keyframes of a segment with fewer than 3 used ones keep their value."""
+    out = s.copy()
+    seg = np.asarray(segments)
+    used = np.zeros(len(s), bool)
+    used[list(use)] = True
+    for g in np.unique(seg):
+        idx = np.flatnonzero(seg == g)
+        ok = idx[used[idx]]
+        if len(ok) < 3:
+            continue
+        t = np.searchsorted(idx, ok).astype(np.float64)
+        A = np.stack([np.ones_like(t), t], 1)
+        w = np.ones(len(ok))
+        for _ in range(5):
+            coef = np.linalg.lstsq(A * w[:, None], s[ok] * w, rcond=None)[0]
+            r = s[ok] - A @ coef
+            c = 3.0 * 1.4826 * max(float(np.median(np.abs(r - np.median(r)))), 1e-6)
+            w = np.clip(1.0 - (r / c) ** 2, 0.0, None) ** 2
+        out[idx] = coef[0] + coef[1] * np.arange(len(idx))
+    return out
 
 
 def align_turn(
