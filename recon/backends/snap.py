@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.spatial import cKDTree
 
 from recon.backends import FusionInput, frame_points_O
@@ -53,6 +54,21 @@ class SnapConfig:
     """Fewest such points that move a vertex."""
     spread_iterations: int = 40
     """Rounds in which vertices that did not move take their moved neighbours' mean shift."""
+    normal_rings: int = 8
+    """The direction each vertex moves along: the mesh's area-weighted face normals, averaged
+    over this many rings of neighbours (0: the ``normals`` given, the TSDF gradient's). On a wall
+    two voxels thick the gradient's normals are noisy (5 % of the YCB bowl's vertices more than
+    38° from the faces'), and moves of 1-3 mm along them folded the 1 mm mesh: 127k crossing
+    edges and 27k flipped faces of 230k; averaged over 8 rings, 21k and 5.9k."""
+    medial_gap_m: float = 0.0003
+    """Each vertex stops this far (m, in all) short of the medial surface between it and the mesh
+    across from it along its normal (:func:`wall_room`): the two sheets of a thin wall move toward
+    each other by at most half their distance less half this, so they keep at least this apart
+    and never pass each other (the YCB bowl's, 0.9 mm apart, crossed on 16 % of the area where
+    the two sides' points, from frames tracked ~1 mm apart, overlap)."""
+    repair_rounds: int = 8
+    """Rounds of :func:`undo_crossings` after the snap: the shifts of the vertices around edges
+    that pass through a triangle are halved (zeroed in the last round)."""
 
 
 def observed_points(inputs: FusionInput, idx: list[int], per_frame: int) -> tuple[F64, F64]:
@@ -114,14 +130,21 @@ def snap_mesh(
     points: F64,
     views: F64,
     cfg: SnapConfig,
-) -> tuple[F64, int]:
+) -> tuple[F64, dict[str, int]]:
     """:func:`snap_to_points` on the ``movable`` vertices of a mesh, the shifts then spread
     (:func:`spread_shifts`, ``cfg.spread_iterations``) to movable vertices too sparsely seen to
-    move on their own (a thickened wall seen at grazing angles). Returns the vertices and the
-    number that moved on their own."""
+    move on their own (a thickened wall seen at grazing angles), held on their own side of the
+    medial surface (:func:`wall_room`, ``cfg.medial_gap_m``) and taken back where the moved
+    surface still crosses itself (:func:`undo_crossings`). Returns the vertices and counts: moved
+    on their own (``snapped``), shifts shortened at the medial surface (``medial_limited``), and
+    vertices whose shift :func:`undo_crossings` reduced (``crossing_reduced``) or could not clear
+    (``crossing_left``)."""
     V = np.asarray(verts, np.float64)
+    F = np.asarray(faces, np.int64)
     n = np.asarray(normals, np.float64)
     n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    if cfg.normal_rings > 0:
+        n = smooth_normals(V, F, cfg.normal_rings, n)
     idx = np.flatnonzero(movable)
     moved_v, moved = snap_to_points(V[idx], n[idx], points, views, cfg)
     shift = np.zeros(len(V))
@@ -129,9 +152,110 @@ def snap_mesh(
     known = np.zeros(len(V), bool)
     known[idx[moved]] = True
     if cfg.spread_iterations > 0:
-        shift = spread_shifts(len(V), faces, shift, known | ~movable, cfg.spread_iterations)
+        shift = spread_shifts(len(V), F, shift, known | ~movable, cfg.spread_iterations)
     shift[~movable] = 0.0
-    return V + shift[:, None] * n, int(moved.sum())
+    go = np.flatnonzero(shift != 0.0)
+    limited = 0
+    if len(go):
+        room_in, room_out = wall_room(V, F, n, go)
+        lo = -np.maximum(0.5 * (room_in - cfg.medial_gap_m), 0.0)
+        hi = np.maximum(0.5 * (room_out - cfg.medial_gap_m), 0.0)
+        clipped = np.clip(shift[go], lo, hi)
+        limited = int((clipped != shift[go]).sum())
+        shift[go] = clipped
+    shift, reduced, left = undo_crossings(V, F, n, shift, cfg.repair_rounds)
+    counts = {
+        "snapped": int(moved.sum()),
+        "medial_limited": limited,
+        "crossing_reduced": reduced,
+        "crossing_left": left,
+    }
+    return V + shift[:, None] * n, counts
+
+
+def smooth_normals(verts: F64, faces: NDArray[np.int64], rings: int, like: F64) -> F64:
+    """(V, 3) unit vertex normals: the area-weighted normals of the faces around each vertex,
+    averaged ``rings`` times with its neighbours' (over the mesh's edges), turned to agree with
+    ``like`` (the outward normals given) on the whole (the winding's sign is not assumed)."""
+    V = np.asarray(verts, np.float64)
+    F = np.asarray(faces, np.int64)
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    m = np.zeros_like(V)
+    for k in range(3):
+        np.add.at(m, F[:, k], fn)
+    A = _adjacency(len(V), F)
+    for _ in range(rings):
+        m = m / np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-12)
+        m = m + A @ m
+    m = m / np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-12)
+    if np.einsum("ij,ij->", m, like) < 0:
+        m = -m
+    return m
+
+
+def wall_room(
+    verts: F64, faces: NDArray[np.int64], normals: F64, which: NDArray[np.int64]
+) -> tuple[F64, F64]:
+    """For the vertices ``which``: the distance (m) along ``-normals`` (into the solid) and along
+    ``+normals`` to the first triangle of the mesh that does not hold the vertex (inf where the
+    ray leaves the mesh). On a thin wall, the distance in is the wall's thickness at the vertex;
+    half of it is the medial surface."""
+    from recon.crossing import raycasting_scene, tensor
+
+    V = np.asarray(verts, np.float64)
+    F = np.asarray(faces, np.int64)
+    scene, c = raycasting_scene(V, F)
+    w = np.asarray(which, np.int64)
+    out = []
+    for sign in (-1.0, 1.0):
+        rays = np.concatenate([V[w] - c, sign * normals[w]], axis=1)
+        hit = scene.list_intersections(tensor(rays))
+        t = hit["t_hit"].numpy().astype(np.float64)
+        ray = hit["ray_ids"].numpy().astype(np.int64)
+        prim = hit["primitive_ids"].numpy().astype(np.int64)
+        other = (t > 0) & ~(F[prim] == w[ray, None]).any(axis=1)
+        room = np.full(len(w), np.inf)
+        np.minimum.at(room, ray[other], t[other])
+        out.append(room)
+    return out[0], out[1]
+
+
+def undo_crossings(
+    verts: F64, faces: NDArray[np.int64], normals: F64, shift: F64, rounds: int
+) -> tuple[F64, int, int]:
+    """``shift`` (V,) along ``normals`` reduced until the moved mesh no longer crosses itself
+    (:func:`recon.crossing.crossing_vertices`): in each of ``rounds`` rounds the shifts of the
+    vertices of crossing edges and of the triangles they pass through, and of those vertices'
+    neighbours, are halved (zeroed in the last round; the unmoved surface, marching cubes', does
+    not cross itself). Returns the shifts, how many vertices had theirs reduced, and how many
+    crossing vertices with a shift were left after the last round."""
+    from recon.crossing import crossing_vertices
+
+    s = np.array(shift, np.float64)
+    F = np.asarray(faces, np.int64)
+    touched = np.zeros(len(s), bool)
+    if rounds <= 0 or not np.any(s):
+        return s, 0, 0
+    ring = _adjacency(len(s), F)
+    for r in range(rounds):
+        bad = crossing_vertices(verts + s[:, None] * normals, F) & (s != 0)
+        if not bad.any():
+            return s, int(touched.sum()), 0
+        bad |= (ring @ bad.astype(np.float64)) > 0
+        bad &= s != 0
+        s[bad] = 0.0 if r == rounds - 1 else 0.5 * s[bad]
+        touched |= bad
+    left = crossing_vertices(verts + s[:, None] * normals, F) & (s != 0)
+    return s, int(touched.sum()), int(left.sum())
+
+
+def _adjacency(n_vertices: int, faces: NDArray[np.int64]) -> csr_matrix:
+    """(V, V) vertex adjacency over the mesh's edges, both directions, entries 1."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.concatenate([e, e[:, ::-1]])
+    A = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices)).tocsr()
+    A.data[:] = 1.0
+    return A
 
 
 def thin_wall_fraction(points: F64, views: F64, wall_m: float, max_dot: float, sample: int = 20000) -> float:
@@ -155,12 +279,7 @@ def spread_shifts(
     """``shift`` (V,) extended from the ``known`` vertices to their neighbours over the mesh's edges:
     ``iterations`` rounds in which each unknown vertex takes the mean of its neighbours' values
     (known ones keep theirs; a vertex no known value reaches keeps 0)."""
-    from scipy.sparse import coo_matrix
-
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    e = np.concatenate([e, e[:, ::-1]])
-    A = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices)).tocsr()
-    A.data[:] = 1.0
+    A = _adjacency(n_vertices, faces)
     val = np.where(known, shift, 0.0)
     have = known.astype(np.float64)
     for _ in range(iterations):

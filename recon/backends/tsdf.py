@@ -274,11 +274,11 @@ class TSDFBackend:
         g = np.clip(np.rint((verts - origin) / vox).astype(int), 0, np.array(shape) - 1)
         gi = np.ravel_multi_index((g[:, 0], g[:, 1], g[:, 2]), shape)
         observed = seen[gi] & (np.abs(field[gi]) < 0.999)
-        snapped = 0
+        snap_counts: dict[str, int] = {}
         if c.snap.enabled and (thin >= c.thin_fraction or not c.snap.thin_only):
             # skimage's normals point down the field's gradient (inward here): outward is -grad
             pts, views = observed_points(inputs, idx, c.snap.per_frame)
-            verts, snapped = snap_mesh(verts, faces, -grad, observed, pts, views, c.snap)
+            verts, snap_counts = snap_mesh(verts, faces, -grad, observed, pts, views, c.snap)
         colours = np.full((len(verts), 3), 128, np.uint8)
         has = colw[gi] > 0
         colours[has] = np.clip(col[gi[has]] / colw[gi[has], None], 0, 255).astype(np.uint8)
@@ -291,7 +291,8 @@ class TSDFBackend:
             "seen_voxels": int(seen.sum()),
             "free_voxels": int((free > 0).sum()),
             "ray_carved_unseen_voxels": ray_carved,
-            "snapped_vertices": snapped,
+            "snapped_vertices": snap_counts.get("snapped", 0),
+            "snap": snap_counts,
             "thin_wall_fraction": thin,
             "wall_s": time.perf_counter() - t0,
         }

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 
-from recon.backends.snap import SnapConfig, snap_to_points, thin_wall_fraction
+from recon.backends.snap import SnapConfig, snap_mesh, snap_to_points, thin_wall_fraction
 
 
 def _wall(rng: np.random.Generator, n: int = 40000, wall_m: float = 0.0009) -> tuple[np.ndarray, np.ndarray]:
@@ -57,3 +58,108 @@ def test_thin_wall_fraction_tells_a_wall_from_a_solid() -> None:
     nrm = np.zeros((n, 3))
     nrm[np.arange(n), ax] = sign
     assert thin_wall_fraction(C, nrm, 0.002, -0.3) < 0.1
+
+
+def _union_of(a: trimesh.Trimesh, b: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The two meshes as one (vertices and faces side by side, nothing merged)."""
+    return trimesh.Trimesh(
+        np.concatenate([a.vertices, b.vertices]),
+        np.concatenate([a.faces, b.faces + len(a.vertices)]),
+        process=False,
+    )
+
+
+def _shell_case(
+    misregistration_m: float,
+) -> tuple[trimesh.Trimesh, np.ndarray, np.ndarray, np.ndarray, float]:
+    """A closed spherical shell 0.9 mm thick (outer face at R = 30 mm) as a TSDF gives it, each
+    sheet 1.5 mm outside its face (the outer sheet an icosphere, the inner one an inverted
+    icosphere inside it), and points on both faces seen from their own side with 0.2 mm noise:
+    the inner face's points are pushed outward by up to ``misregistration_m`` (frames of the two
+    sides tracked apart), by nothing at the bottom (z = -R) rising linearly in z to all of it at
+    the top, so for a value above the 0.9 mm wall they lie beyond the outer face's over the upper
+    part and the snapped sheets there would pass each other, crossing where they meet."""
+    rng = np.random.default_rng(3)
+    R, wall, thick = 0.03, 0.0009, 0.0015
+    outer = trimesh.creation.icosphere(4, R + thick)
+    inner = trimesh.creation.icosphere(4, R - wall - thick)
+    inner.invert()
+    mesh = _union_of(outer, inner)
+    n = 120000
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    side = rng.random(n) < 0.5  # True: the outer face, seen from outside
+    r = np.where(side, R, R - wall + misregistration_m * (1 + u[:, 2]) / 2) + rng.normal(0, 2e-4, n)
+    P = u * r[:, None]
+    views = np.where(side[:, None], u, -u)
+    normals = np.asarray(mesh.vertex_normals)
+    return mesh, normals, P, views, R - wall / 2
+
+
+def test_the_two_sheets_of_a_wall_never_pass_each_other() -> None:
+    """With the inner face's points beyond the outer face's over the upper part, the old snap put
+    the inner sheet outside the outer one there (the sheets crossing around z = -R/4, 4 % of
+    the area; the asset stage refuses >= 0.1 %); now the inner stops short of the medial surface."""
+    from recon.inertia import self_intersection_area
+
+    mesh, normals, P, V, medial = _shell_case(0.0024)
+    F = np.asarray(mesh.faces)
+    out, counts = snap_mesh(
+        np.asarray(mesh.vertices), F, normals, np.ones(len(normals), bool), P, V, SnapConfig()
+    )
+    assert counts["snapped"] > 0.9 * len(normals)
+    assert counts["medial_limited"] > 0.2 * len(normals)  # the inner sheet's upper part
+    r = np.linalg.norm(out, axis=1)
+    n_outer = len(mesh.vertices) // 2
+    cfg = SnapConfig()
+    # each sheet on its own side of the medial surface, at least half the gap from it
+    assert r[:n_outer].min() >= medial + cfg.medial_gap_m / 2 - 5e-5
+    assert r[n_outer:].max() <= medial - cfg.medial_gap_m / 2 + 5e-5
+    assert self_intersection_area(trimesh.Trimesh(out, F, process=False))[0] == 0
+
+
+def test_snap_of_a_shell_still_lands_on_both_faces() -> None:
+    """Correctly registered sides: each sheet goes onto its own face (the medial limit does not bind)."""
+    mesh, normals, P, V, _medial = _shell_case(0.0)
+    out, counts = snap_mesh(
+        np.asarray(mesh.vertices),
+        np.asarray(mesh.faces),
+        normals,
+        np.ones(len(normals), bool),
+        P,
+        V,
+        SnapConfig(),
+    )
+    r = np.linalg.norm(out, axis=1)
+    n_outer = len(mesh.vertices) // 2
+    assert np.abs(r[:n_outer] - 0.03).max() < 1.5e-4
+    assert np.abs(r[n_outer:] - (0.03 - 0.0009)).max() < 1.5e-4
+    assert counts["medial_limited"] == 0 and counts["crossing_reduced"] == 0
+
+
+def test_crossing_edges_finds_what_the_exact_test_finds() -> None:
+    from recon.crossing import crossing_edges, crossing_vertices
+    from recon.inertia import self_intersection_area
+
+    sphere = trimesh.creation.icosphere(4, 0.05)
+    assert len(crossing_edges(sphere.vertices, sphere.faces)[0]) == 0
+    a = trimesh.creation.box((0.02, 0.02, 0.02))
+    b = a.copy()
+    b.apply_translation((0.01, 0.005, 0.003))
+    both = _union_of(a, b)
+    E, _f = crossing_edges(both.vertices, both.faces)
+    assert len(E) > 0
+    pairs = self_intersection_area(both)[0]
+    assert pairs > 0
+    # every flagged vertex belongs to a face the exact test flags, and the reverse
+    import open3d as o3d
+
+    om = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(both.vertices)),
+        o3d.utility.Vector3iVector(np.asarray(both.faces)),
+    )
+    exact = np.unique(np.asarray(om.get_self_intersecting_triangles()))
+    on_exact = np.zeros(len(both.vertices), dtype=np.bool_)
+    on_exact[np.asarray(both.faces)[exact].ravel()] = True
+    flagged = crossing_vertices(both.vertices, both.faces)
+    assert np.array_equal(flagged, on_exact)

@@ -1,0 +1,134 @@
+"""Where a closed triangle mesh crosses itself, fast enough for a mesh of a few hundred thousand faces.
+
+Two triangles that cross (not coplanar) meet along a segment whose ends lie where an edge of
+one passes through the other, so every crossing shows as an edge that passes through a triangle
+it does not belong to. :func:`crossing_edges` casts each edge as a ray (Open3D's Embree
+``RaycastingScene``) from just after its first vertex to just before its second and reports the
+edges that hit a triangle on the way. Open3D's exact pairwise test
+(:func:`recon.inertia.self_intersection_area`, the asset stage's) tests every pair of bounding
+boxes: ~2 s at 16k faces, minutes at the 190k faces of a thin wall fused at 1 mm; this is ~0.2 s.
+Hits on a triangle that shares a vertex with the edge are left out, as the exact test leaves out
+pairs of triangles that share one. Units: those of the vertices.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+
+def raycasting_scene(vertices: F64, faces: NDArray[np.int64]) -> tuple[Any, F64]:
+    """An Open3D ``RaycastingScene`` of the mesh, in coordinates less their mean (float32 then keeps
+    ~1e-8 of the extent), and that mean: rays and points given to it must be shifted by it too."""
+    import open3d as o3d
+
+    V = np.asarray(vertices, np.float64)
+    c = V.mean(axis=0) if len(V) else np.zeros(3)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(tensor(V - c), tensor(np.asarray(faces, np.int64), np.uint32))
+    return scene, c
+
+
+def tensor(a: NDArray[Any], dtype: type = np.float32) -> Any:
+    """``a`` as an Open3D tensor of ``dtype``."""
+    import open3d as o3d
+
+    return o3d.core.Tensor(np.ascontiguousarray(a, dtype=dtype))  # type: ignore[call-overload]
+
+
+def unique_edges(faces: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(E, 2) the mesh's undirected edges, each once (lower vertex index first)."""
+    f = np.asarray(faces, np.int64)
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    return np.unique(e, axis=0)
+
+
+def crossing_edges(
+    vertices: F64,
+    faces: NDArray[np.int64],
+    end_gap: float = 1e-3,
+    inside: float = 1e-4,
+    min_sine: float = 1e-3,
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Every (edge, triangle) pair of the mesh where the edge passes through a triangle that does
+    not hold either of its vertices.
+
+    Returns ``(edges (C, 2) vertex indices, faces (C,) indices into ``faces``)``; an edge appears
+    once per triangle it passes through. Each edge is cast from ``end_gap`` of its length after
+    its first vertex to ``end_gap`` before its second; a hit counts where all three barycentric
+    coordinates exceed ``inside`` (through the triangle, not along its border) and the edge is not
+    in the triangle's plane (the sine of its angle to the plane above ``min_sine``).
+    """
+    V = np.asarray(vertices, np.float64)
+    F = np.asarray(faces, np.int64)
+    if len(F) == 0:
+        return np.zeros((0, 2), np.int64), np.zeros(0, np.int64)
+    E = unique_edges(F)
+    scene, c = raycasting_scene(V, F)
+    Vc = V - c
+    a, b = Vc[E[:, 0]], Vc[E[:, 1]]
+    d = b - a
+    rays = np.concatenate([a + end_gap * d, (1.0 - 2.0 * end_gap) * d], axis=1).astype(np.float32)
+    hit = scene.list_intersections(tensor(rays))
+    t = hit["t_hit"].numpy()
+    ray = hit["ray_ids"].numpy().astype(np.int64)
+    prim = hit["primitive_ids"].numpy().astype(np.int64)
+    uv = hit["primitive_uvs"].numpy()
+    # through the triangle's inside: a ray that only touches its border (an edge lying on a
+    # grid plane of marching cubes, through another triangle's vertex) is not a crossing
+    bary = np.stack([uv[:, 0], uv[:, 1], 1.0 - uv[:, 0] - uv[:, 1]], axis=1)
+    keep = (t > 0.0) & (t < 1.0) & (bary.min(axis=1) > inside)
+    ray, prim = ray[keep], prim[keep]
+    # a ray along its edge grazes the triangles at the edge's ends (float32): those do not count,
+    # nor do triangles the edge lies in the plane of (in float32 a ray in a triangle's plane, as
+    # marching cubes' edges on one grid plane are, can report a hit anywhere along it)
+    tri = F[prim]
+    own = (tri == E[ray, 0:1]).any(axis=1) | (tri == E[ray, 1:2]).any(axis=1)
+    fn = np.cross(V[tri[:, 1]] - V[tri[:, 0]], V[tri[:, 2]] - V[tri[:, 0]])
+    de = d[ray]
+    sin = np.abs(np.einsum("ij,ij->i", fn, de)) / np.maximum(
+        np.linalg.norm(fn, axis=1) * np.linalg.norm(de, axis=1), 1e-300
+    )
+    ok = ~own & (sin > min_sine)
+    return E[ray[ok]], prim[ok]
+
+
+def crossing_vertices(vertices: F64, faces: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """(V,) True on the vertices of the edges that pass through a triangle and of the triangles
+    they pass through (:func:`crossing_edges`)."""
+    E, f = crossing_edges(vertices, faces)
+    out = np.zeros(len(vertices), bool)
+    out[E.ravel()] = True
+    out[np.asarray(faces, np.int64)[f].ravel()] = True
+    return out
+
+
+def crossing_area_fraction(vertices: F64, faces: NDArray[np.int64]) -> float:
+    """Share of the surface area held by the triangles involved in a crossing (each crossing edge's
+    two triangles and the triangle it passes through; :func:`crossing_edges`): the asset stage's
+    figure (:func:`recon.inertia.self_intersection_area`, which it refuses at
+    :data:`recon.inertia.MINOR_INTERSECTION_AREA`), from above."""
+    V = np.asarray(vertices, np.float64)
+    F = np.asarray(faces, np.int64)
+    E, hit = crossing_edges(V, F)
+    if len(E) == 0:
+        return 0.0
+    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    # faces holding a crossing edge: both its vertices among the face's
+    flagged = np.zeros(len(F), bool)
+    flagged[hit] = True
+    key = np.sort(E, axis=1)
+    fe = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    on = _rows_in(fe, key)
+    flagged[np.tile(np.arange(len(F)), 3)[on]] = True
+    return float(area[flagged].sum() / max(float(area.sum()), 1e-300))
+
+
+def _rows_in(a: NDArray[np.int64], b: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """Mask of the rows of ``a`` (N, 2) that occur in ``b`` (M, 2) (non-negative integers)."""
+    m = int(max(a.max(initial=0), b.max(initial=0))) + 1
+    return np.isin(a[:, 0] * m + a[:, 1], b[:, 0] * m + b[:, 1])
