@@ -35,6 +35,16 @@ class MeshConfig:
     """Keep only the largest connected component."""
     smooth_iterations: int = 0
     """Taubin smoothing passes before decimation (0 = none)."""
+    max_crossing_area: float = 5e-4
+    """Where the full mesh's share of the area on triangles that cross the surface
+    (:func:`recon.crossing.crossing_area_fraction`) is below this, a decimation is kept only if its
+    share stays below this too (:func:`_decimate_uncrossed`). The asset stage refuses 1e-3
+    (:data:`recon.inertia.MINOR_INTERSECTION_AREA`); on the YCB bowl's 1 mm wall quadric collapse
+    made the two sides cross on 0.9 % of the area at 20k faces, 0.2 % at 50k."""
+    crossing_smooth_iterations: int = 10
+    """Taubin passes on the full mesh before a second decimation, where the first crosses itself:
+    a thin wall's noise (the snapped YCB bowl's) is what the collapses fold across the other side
+    (after 10 passes, 0.01 % at 50k faces)."""
 
 
 @dataclass
@@ -199,17 +209,62 @@ def _orient(mesh: trimesh.Trimesh) -> None:
     trimesh.repair.fix_inversion(mesh)
 
 
-def _decimate(mesh: trimesh.Trimesh, target: int) -> tuple[trimesh.Trimesh, dict[str, Any]]:
+def _decimate(
+    mesh: trimesh.Trimesh,
+    target: int,
+    max_crossing_area: float = np.inf,
+    scales: tuple[float, ...] = (1.0, 1.5, 2.5),
+    use_manifold: bool = True,
+) -> tuple[trimesh.Trimesh, dict[str, Any]]:
     """:func:`recon.decimate.decimate` with this module's repair (close, orient, separate pinches)
-    and checks (:func:`mesh_checks`)."""
+    and checks (:func:`mesh_checks`, and a crossing area below ``max_crossing_area``)."""
+    from recon.crossing import crossing_area_fraction
     from recon.decimate import decimate
+
+    def check(m: trimesh.Trimesh) -> bool:
+        if not mesh_checks(m)["ok"]:
+            return False
+        return bool(
+            np.isinf(max_crossing_area) or crossing_area_fraction(m.vertices, m.faces) < max_crossing_area
+        )
 
     return decimate(
         mesh,
         target,
-        check=lambda m: bool(mesh_checks(m)["ok"]),
+        check=check,
         repair=lambda m: _separate_coincident(_close(m, True)),
+        scales=scales,
+        use_manifold=use_manifold,
     )
+
+
+def _decimate_uncrossed(
+    full: trimesh.Trimesh, c: MeshConfig, crossing_before: float
+) -> tuple[trimesh.Trimesh, dict[str, Any]]:
+    """The decimation :func:`build_mesh` keeps. A full mesh that crosses itself on less than
+    ``c.max_crossing_area`` of its area must decimate below that too: first both quadric methods
+    at the target; where both cross (a thin wall), the same after ``c.crossing_smooth_iterations``
+    Taubin passes at 1x, 1.5x and 2.5x the target, then manifold3d; where everything crosses, the
+    decimation without the limit (as for a full mesh that already crosses)."""
+    if crossing_before >= c.max_crossing_area:
+        return _decimate(full, c.target_faces)
+    mesh, dec = _decimate(full, c.target_faces, c.max_crossing_area, scales=(1.0,), use_manifold=False)
+    if dec.get("decimated") or len(full.faces) <= c.target_faces:
+        return mesh, dec
+    tried = list(dec.get("failed", []))
+    if c.crossing_smooth_iterations > 0:
+        smooth = full.copy()
+        trimesh.smoothing.filter_taubin(smooth, iterations=c.crossing_smooth_iterations)
+        if mesh_checks(smooth)["ok"]:
+            mesh, dec = _decimate(smooth, c.target_faces, c.max_crossing_area)
+            if dec.get("decimated"):
+                dec["failed"] = tried + list(dec.get("failed", []))
+                dec["smoothed_before_decimation"] = c.crossing_smooth_iterations
+                return mesh, dec
+            tried += [f"smoothed_{n}" for n in dec.get("failed", [])]
+    mesh, dec = _decimate(full, c.target_faces)
+    dec["crossing_limit_failed"] = tried
+    return mesh, dec
 
 
 def build_mesh(
@@ -231,7 +286,10 @@ def build_mesh(
     if not before["ok"]:
         raise MeshError(f"mesh: the fused surface is not closed and manifold after repair ({before})")
     full = mesh
-    mesh, dec = _decimate(mesh, c.target_faces)
+    from recon.crossing import crossing_area_fraction
+
+    crossing_before = crossing_area_fraction(mesh.vertices, mesh.faces)
+    mesh, dec = _decimate_uncrossed(mesh, c, crossing_before)
     if dec.get("decimated"):
         # decimated surface -> dense samples of the full one (includes a ~0.1 mm sampling floor)
         dense = trimesh.sample.sample_surface(full, 200000, seed=0)[0]
@@ -243,6 +301,8 @@ def build_mesh(
     checks = mesh_checks(mesh)
     checks.update(dec)
     checks["faces_before_decimation"] = before["faces"]
+    checks["crossing_area_before_decimation"] = crossing_before
+    checks["crossing_area_fraction"] = crossing_area_fraction(mesh.vertices, mesh.faces)
     _, nearest = cKDTree(np.asarray(vertices)).query(mesh.vertices)
     observed = np.asarray(vertex_observed, bool)[nearest]
     centroid = np.asarray(mesh.center_mass, np.float64)
