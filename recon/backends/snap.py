@@ -12,6 +12,13 @@ offset of the observed points near its normal line that were seen from the side 
 faces (the camera in front of the surface: ``n . (c - p) > 0``). The outer sheet of a bowl's
 wall goes to the outer surface's points, the inner sheet to the inner's. The mesh's topology is
 unchanged. Vertices with too few such points (unseen space, the grid's closing faces) stay.
+
+:func:`snap_mesh` keeps the two sheets apart, which the points alone do not: frames of the two
+sides tracked ~1 mm apart put the inner side's points beyond the outer's on a 0.9 mm wall, and
+moves of 1-3 mm along noisy normals fold a 1 mm mesh (the YCB bowl's snapped surface crossed
+itself on 16 % of its area). The move directions are smoothed (:func:`smooth_normals`), no vertex
+passes the medial surface between it and the mesh across from it (:func:`wall_room`), and the
+shifts are taken back where the moved mesh still crosses itself (:func:`undo_crossings`).
 Frames: O object, C camera. Units: m.
 """
 
