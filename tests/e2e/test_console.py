@@ -123,7 +123,13 @@ def test_run_shows_live_progress_then_pause_stop_and_emergency_stop(console: Con
     run_scan_id = run_scan.get_attribute("data-testid").rsplit("-", 1)[1]
     screenshot(page, "02_run_live")
 
-    # the embedded 3D view, on its own
+    # pause at once: a one-object run on a fast machine can end while the 3D view loads
+    _by(page, "btn-pause").click()
+    expect(_by(page, "cell-state")).to_have_text("paused")
+    page.wait_for_timeout(1500)
+    frozen = _by(page, "cell-simtime").inner_text()
+
+    # the embedded 3D view, on its own (the paused cell's last cloud and grasps stay in it)
     view = page.context.new_page()
     view.goto(console.viewer_url)
     expect(view.locator("canvas").first).to_be_visible(timeout=30_000)
@@ -131,12 +137,8 @@ def test_run_shows_live_progress_then_pause_stop_and_emergency_stop(console: Con
     screenshot(view, "03_viewer_3d", full_page=False)
     view.close()
 
-    _by(page, "btn-pause").click()
-    expect(_by(page, "cell-state")).to_have_text("paused")
-    page.wait_for_timeout(1500)
-    frozen = _by(page, "cell-simtime").inner_text()
-    page.wait_for_timeout(2000)
     assert _by(page, "cell-simtime").inner_text() == frozen, "the cell went on while paused"
+    expect(_by(page, "cell-state")).to_have_text("paused")
     _by(page, "btn-resume").click()
     expect(_by(page, "cell-state")).to_have_text("running")
     _by(page, "btn-stop").click()
