@@ -43,8 +43,15 @@ def tensor(a: NDArray[Any], dtype: type = np.float32) -> Any:
 def unique_edges(faces: NDArray[np.int64]) -> NDArray[np.int64]:
     """(E, 2) the mesh's undirected edges, each once (lower vertex index first)."""
     f = np.asarray(faces, np.int64)
+    if len(f) == 0:
+        return np.zeros((0, 2), np.int64)
     e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    return np.unique(e, axis=0)
+    m = int(e.max()) + 1
+    # sorted 1-D keys: np.unique(axis=0) took 1.1 s on the YCB bowl's 230k faces, and numpy 2.4's
+    # np.unique of 1-D values (hashed) 0.6 s; a sort takes 15 ms
+    key = np.sort(e[:, 0] * m + e[:, 1])
+    key = key[np.r_[True, key[1:] != key[:-1]]]
+    return np.stack([key // m, key % m], axis=1)
 
 
 def crossing_edges(
@@ -53,6 +60,7 @@ def crossing_edges(
     end_gap: float = 1e-3,
     inside: float = 1e-4,
     min_sine: float = 1e-3,
+    edges: NDArray[np.int64] | None = None,
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Every (edge, triangle) pair of the mesh where the edge passes through a triangle that does
     not hold either of its vertices.
@@ -61,13 +69,33 @@ def crossing_edges(
     once per triangle it passes through. Each edge is cast from ``end_gap`` of its length after
     its first vertex to ``end_gap`` before its second; a hit counts where all three barycentric
     coordinates exceed ``inside`` (through the triangle, not along its border) and the edge is not
-    in the triangle's plane (the sine of its angle to the plane above ``min_sine``).
+    in the triangle's plane (the sine of its angle to the plane above ``min_sine``). ``edges``:
+    :func:`unique_edges` of ``faces`` where the caller already has them (they depend on the faces only).
     """
     V = np.asarray(vertices, np.float64)
     F = np.asarray(faces, np.int64)
     if len(F) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0, np.int64)
-    E = unique_edges(F)
+    E = unique_edges(F) if edges is None else np.asarray(edges, np.int64)
+    which, prim = crossing_pairs(V, F, E, end_gap, inside, min_sine)
+    return E[which], prim
+
+
+def crossing_pairs(
+    vertices: F64,
+    faces: NDArray[np.int64],
+    edges: NDArray[np.int64],
+    end_gap: float = 1e-3,
+    inside: float = 1e-4,
+    min_sine: float = 1e-3,
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """:func:`crossing_edges` for the given ``edges`` (E, 2) only (each cast through the whole
+    mesh): (indices into ``edges``, indices into ``faces``) of the crossing pairs."""
+    V = np.asarray(vertices, np.float64)
+    F = np.asarray(faces, np.int64)
+    E = np.asarray(edges, np.int64).reshape(-1, 2)
+    if len(F) == 0 or len(E) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
     scene, c = raycasting_scene(V, F)
     Vc = V - c
     a, b = Vc[E[:, 0]], Vc[E[:, 1]]
@@ -94,13 +122,15 @@ def crossing_edges(
         np.linalg.norm(fn, axis=1) * np.linalg.norm(de, axis=1), 1e-300
     )
     ok = ~own & (sin > min_sine)
-    return E[ray[ok]], prim[ok]
+    return ray[ok], prim[ok]
 
 
-def crossing_vertices(vertices: F64, faces: NDArray[np.int64]) -> NDArray[np.bool_]:
+def crossing_vertices(
+    vertices: F64, faces: NDArray[np.int64], edges: NDArray[np.int64] | None = None
+) -> NDArray[np.bool_]:
     """(V,) True on the vertices of the edges that pass through a triangle and of the triangles
-    they pass through (:func:`crossing_edges`)."""
-    E, f = crossing_edges(vertices, faces)
+    they pass through (:func:`crossing_edges`; ``edges`` as there)."""
+    E, f = crossing_edges(vertices, faces, edges=edges)
     out = np.zeros(len(vertices), bool)
     out[E.ravel()] = True
     out[np.asarray(faces, np.int64)[f].ravel()] = True

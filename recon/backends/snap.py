@@ -110,7 +110,9 @@ def snap_to_points(
     chunk = 20000
     for a in range(0, len(V), chunk):  # chunks bound the (chunk, k, 3) arrays
         v, nn = V[a : a + chunk], n[a : a + chunk]
-        dist, j = tree.query(v, k=min(cfg.neighbours, len(points)), distance_upper_bound=cfg.radius_m)
+        dist, j = tree.query(
+            v, k=min(cfg.neighbours, len(points)), distance_upper_bound=cfg.radius_m, workers=-1
+        )
         ok = np.isfinite(dist)
         j = np.where(ok, j, 0)
         d = points[j] - v[:, None, :]
@@ -231,29 +233,78 @@ def undo_crossings(
     verts: F64, faces: NDArray[np.int64], normals: F64, shift: F64, rounds: int
 ) -> tuple[F64, int, int]:
     """``shift`` (V,) along ``normals`` reduced until the moved mesh no longer crosses itself
-    (:func:`recon.crossing.crossing_vertices`): in each of ``rounds`` rounds the shifts of the
+    (:func:`recon.crossing.crossing_pairs`): in each of ``rounds`` rounds the shifts of the
     vertices of crossing edges and of the triangles they pass through, and of those vertices'
     neighbours, are halved (zeroed in the last round; the unmoved surface, marching cubes', does
     not cross itself). Returns the shifts, how many vertices had theirs reduced, and how many
-    crossing vertices with a shift were left after the last round."""
-    from recon.crossing import crossing_vertices
+    crossing vertices with a shift were left after the last round.
+
+    After the first round only the edges near the vertices whose shift changed are cast again
+    (midpoint within 1.5 longest edges plus the largest change of them): the others cross the
+    same triangles as before (on the YCB bowl's 230k faces, 9 full checks were 7 s)."""
+    from recon.crossing import crossing_pairs, unique_edges
 
     s = np.array(shift, np.float64)
+    V0 = np.asarray(verts, np.float64)
     F = np.asarray(faces, np.int64)
     touched = np.zeros(len(s), bool)
     if rounds <= 0 or not np.any(s):
         return s, 0, 0
     ring = _adjacency(len(s), F)
+    E = unique_edges(F)
+    pe, pf = np.zeros(0, np.int64), np.zeros(0, np.int64)
+    changed: NDArray[np.bool_] | None = None
+    delta = 0.0
+
+    def bad_now() -> NDArray[np.bool_]:
+        nonlocal pe, pf
+        V = V0 + s[:, None] * normals
+        if changed is None:
+            pe, pf = crossing_pairs(V, F, E)
+        else:
+            near = _edges_near(V, E, np.flatnonzero(changed), delta)
+            keep = ~near[pe]
+            ids = np.flatnonzero(near)
+            e2, f2 = crossing_pairs(V, F, E[ids])
+            pe, pf = np.concatenate([pe[keep], ids[e2]]), np.concatenate([pf[keep], f2])
+        out = np.zeros(len(s), bool)
+        out[E[pe].ravel()] = True
+        out[F[pf].ravel()] = True
+        return out & (s != 0)
+
     for r in range(rounds):
-        bad = crossing_vertices(verts + s[:, None] * normals, F) & (s != 0)
+        bad = bad_now()
         if not bad.any():
             return s, int(touched.sum()), 0
         bad |= (ring @ bad.astype(np.float64)) > 0
         bad &= s != 0
+        before = s[bad].copy()
         s[bad] = 0.0 if r == rounds - 1 else 0.5 * s[bad]
+        changed, delta = bad, float(np.abs(before - s[bad]).max(initial=0.0))
         touched |= bad
-    left = crossing_vertices(verts + s[:, None] * normals, F) & (s != 0)
+    left = bad_now()
     return s, int(touched.sum()), int(left.sum())
+
+
+def _edges_near(V: F64, E: NDArray[np.int64], which: NDArray[np.int64], delta: float) -> NDArray[np.bool_]:
+    """(E,) mask of the edges whose midpoint lies within ``1.5 * longest edge + delta`` of a vertex
+    in ``which`` (from above: the cells of that size around them and their 26 neighbours)."""
+    a, b = V[E[:, 0]], V[E[:, 1]]
+    mid = 0.5 * (a + b)
+    reach = 1.5 * float(np.linalg.norm(b - a, axis=1).max(initial=0.0)) + delta
+    if len(which) == 0 or reach <= 0:
+        return np.zeros(len(E), bool)
+    lo = V.min(axis=0)
+    cell = np.floor((V[which] - lo) / reach).astype(np.int64)
+    off = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    around = (cell[:, None, :] + off[None]).reshape(-1, 3)
+    dims = np.floor((V.max(axis=0) - lo) / reach).astype(np.int64) + 3
+
+    def key(q: NDArray[np.int64]) -> NDArray[np.int64]:
+        return ((q[:, 0] + 1) * dims[1] + (q[:, 1] + 1)) * dims[2] + (q[:, 2] + 1)
+
+    mine = np.floor((mid - lo) / reach).astype(np.int64)
+    return np.isin(key(mine), key(around))
 
 
 def _adjacency(n_vertices: int, faces: NDArray[np.int64]) -> csr_matrix:

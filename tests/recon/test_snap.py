@@ -163,3 +163,44 @@ def test_crossing_edges_finds_what_the_exact_test_finds() -> None:
     on_exact[np.asarray(both.faces)[exact].ravel()] = True
     flagged = crossing_vertices(both.vertices, both.faces)
     assert np.array_equal(flagged, on_exact)
+
+
+def _undo_full(verts: np.ndarray, faces: np.ndarray, normals: np.ndarray, shift: np.ndarray, rounds: int):
+    """:func:`undo_crossings` as it was before the local re-check: every edge cast every round."""
+    from recon.backends.snap import _adjacency
+    from recon.crossing import crossing_vertices
+
+    s = np.array(shift, float)
+    ring = _adjacency(len(s), faces)
+    for r in range(rounds):
+        bad = crossing_vertices(verts + s[:, None] * normals, faces) & (s != 0)
+        if not bad.any():
+            return s
+        bad |= (ring @ bad.astype(float)) > 0
+        bad &= s != 0
+        s[bad] = 0.0 if r == rounds - 1 else 0.5 * s[bad]
+    return s
+
+
+def test_undoing_crossings_recasts_only_near_edges_and_gets_the_same() -> None:
+    """The inner sheet of the shell pushed out through the outer one over its upper part: the local
+    re-check of :func:`undo_crossings` halves exactly the shifts the full re-check halves, and the
+    result no longer crosses itself."""
+    from recon.backends.snap import undo_crossings
+    from recon.crossing import crossing_area_fraction, unique_edges
+
+    mesh, normals, _P, _V, _medial = _shell_case(0.0)
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    n_outer = len(V) // 2
+    shift = np.zeros(len(V))
+    z = V[n_outer:, 2] / 0.03
+    shift[n_outer:] = np.where(z > 0.3, -0.0045 * z, 0.0)  # inner normals point in; 3.9 mm gap: crosses above
+    shift[:n_outer] = -0.0005
+    assert crossing_area_fraction(V + shift[:, None] * normals, F) > 0.01
+    s, reduced, left = undo_crossings(V, F, normals, shift, 8)
+    np.testing.assert_array_equal(s, _undo_full(V, F, normals, shift, 8))
+    assert reduced > 0 and left == 0
+    assert crossing_area_fraction(V + s[:, None] * normals, F) == 0.0
+    # the edges, each once: as numpy's unique rows
+    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    np.testing.assert_array_equal(unique_edges(F), np.unique(e, axis=0))
