@@ -97,6 +97,15 @@ class TSDFConfig:
     thin_trunc_m: float = 0.0025
     """Truncation (m) of a thin-walled object (the default 4 voxels, at least 4 mm, thickens the
     wall by millimetres; with the snap the rest of the thickening is taken off)."""
+    thin_dilate_voxels: int = 1
+    """A thin-walled object's inside is grown by this many voxels before marching cubes (a
+    grey-scale erosion of the field over the 6-neighbour cross, iterated). Its wall (0.9 mm on the
+    YCB bowl) is about a voxel thick, and where noise leaves no voxel inside, marching cubes opens
+    a tunnel through it: the bowl's surface had genus 615, which made xatlas' charts take 95 s
+    (4,900 charts) and both quadric decimations fold through the wall. Grown by one voxel: genus
+    42, xatlas 4 s, decimated to 20k faces without crossing, but F1@1 0.817 -> 0.805 and Chamfer
+    0.73 -> 0.87 mm (the snap takes most of the thickening off, not all). The 26-neighbour cube:
+    genus 6, F1@1 0.78. 0: off."""
     snap: SnapConfig = field(default_factory=SnapConfig)
     """Move the extracted surface onto the observed points seen from each side
     (:mod:`recon.backends.snap`: a thin wall comes out of the TSDF thickened)."""
@@ -266,6 +275,12 @@ class TSDFBackend:
         else:
             field[~seen] = 1.0
         vol = field.reshape(shape)
+        observed_vox = seen & (np.abs(field) < 0.999)
+        if thin >= c.thin_fraction and c.thin_dilate_voxels > 0:
+            cube = ndimage.iterate_structure(ndimage.generate_binary_structure(3, 1), c.thin_dilate_voxels)
+            vol = ndimage.minimum_filter(vol, footprint=cube, mode="nearest")
+            # the grown surface lies up to that far from the voxels that saw it
+            observed_vox = ndimage.binary_dilation(observed_vox.reshape(shape), structure=cube).reshape(-1)
         vol = np.pad(vol, 1, constant_values=1.0)
         if vol.min() >= 0 or vol.max() <= 0:
             raise InvalidInputError("fusion: the fused volume holds no surface (check masks and poses)")
@@ -273,7 +288,7 @@ class TSDFBackend:
         verts = verts - vox + origin  # undo the padding
         g = np.clip(np.rint((verts - origin) / vox).astype(int), 0, np.array(shape) - 1)
         gi = np.ravel_multi_index((g[:, 0], g[:, 1], g[:, 2]), shape)
-        observed = seen[gi] & (np.abs(field[gi]) < 0.999)
+        observed = observed_vox[gi]
         snap_counts: dict[str, int] = {}
         if c.snap.enabled and (thin >= c.thin_fraction or not c.snap.thin_only):
             # skimage's normals point down the field's gradient (inward here): outward is -grad
