@@ -107,12 +107,13 @@ def decimate(
     repair: Repair,
     scales: tuple[float, ...] = (1.0, 1.5, 2.5),
     use_manifold: bool = True,
+    open3d: bool = True,
 ) -> tuple[trimesh.Trimesh, dict[str, Any]]:
     """``mesh`` (closed, manifold) decimated to about ``target`` faces, each candidate passed
     through ``repair`` (merge, orient, separate pinches) and kept only where ``check`` holds;
     the info names the method that won. The mesh itself where it is already small enough.
-    ``scales``: the multiples of ``target`` tried by both quadric methods, in order;
-    ``use_manifold``: then manifold3d's simplification."""
+    ``scales``: the multiples of ``target`` tried by both quadric methods, in order (``open3d``
+    False: fast-simplification's only); ``use_manifold``: then manifold3d's simplification."""
     n0 = len(mesh.faces)
     if target <= 0 or n0 <= target:
         return mesh, {"decimated": False}
@@ -132,10 +133,9 @@ def decimate(
     for extra in scales:
         n = int(extra * target)
         sfx = "" if extra == 1.0 else f"_{extra}x"
-        methods += [
-            (f"quadric{sfx}", lambda n=n: quadric(mesh, n)),  # type: ignore[misc]
-            (f"quadric_open3d{sfx}", lambda n=n: quadric_open3d(mesh, n)),  # type: ignore[misc]
-        ]
+        methods.append((f"quadric{sfx}", lambda n=n: quadric(mesh, n)))  # type: ignore[misc]
+        if open3d:
+            methods.append((f"quadric_open3d{sfx}", lambda n=n: quadric_open3d(mesh, n)))  # type: ignore[misc]
     if use_manifold:
         methods.append(("manifold", lambda: manifold_simplify(mesh, target)))
     for name, make in methods:

@@ -215,6 +215,7 @@ def _decimate(
     max_crossing_area: float = np.inf,
     scales: tuple[float, ...] = (1.0, 1.5, 2.5),
     use_manifold: bool = True,
+    open3d: bool = True,
 ) -> tuple[trimesh.Trimesh, dict[str, Any]]:
     """:func:`recon.decimate.decimate` with this module's repair (close, orient, separate pinches)
     and checks (:func:`mesh_checks`, and a crossing area below ``max_crossing_area``)."""
@@ -235,6 +236,7 @@ def _decimate(
         repair=lambda m: _separate_coincident(_close(m, True)),
         scales=scales,
         use_manifold=use_manifold,
+        open3d=open3d,
     )
 
 
@@ -242,13 +244,16 @@ def _decimate_uncrossed(
     full: trimesh.Trimesh, c: MeshConfig, crossing_before: float
 ) -> tuple[trimesh.Trimesh, dict[str, Any]]:
     """The decimation :func:`build_mesh` keeps. A full mesh that crosses itself on less than
-    ``c.max_crossing_area`` of its area must decimate below that too: first both quadric methods
-    at the target; where both cross (a thin wall), the same after ``c.crossing_smooth_iterations``
-    Taubin passes at 1x, 1.5x and 2.5x the target, then manifold3d; where everything crosses, the
-    decimation without the limit (as for a full mesh that already crosses)."""
+    ``c.max_crossing_area`` of its area must decimate below that too: first fast-simplification's
+    quadric at the target; where it crosses (a thin wall), both quadric methods after
+    ``c.crossing_smooth_iterations`` Taubin passes at 1x, 1.5x and 2.5x the target, then manifold3d;
+    where everything crosses, the decimation without the limit (as for a full mesh that already
+    crosses). (Open3D's quadric on the unsmoothed thin wall crossed as often and took 3 s.)"""
     if crossing_before >= c.max_crossing_area:
         return _decimate(full, c.target_faces)
-    mesh, dec = _decimate(full, c.target_faces, c.max_crossing_area, scales=(1.0,), use_manifold=False)
+    mesh, dec = _decimate(
+        full, c.target_faces, c.max_crossing_area, scales=(1.0,), use_manifold=False, open3d=False
+    )
     if dec.get("decimated") or len(full.faces) <= c.target_faces:
         return mesh, dec
     tried = list(dec.get("failed", []))

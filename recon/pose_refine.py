@@ -116,6 +116,56 @@ def _register(
     return xi, fit
 
 
+def _register_batch(
+    src: Sequence[F64], xi0: F64, c: F64, Q: F64, N: F64, tree: cKDTree, dmax: float, cfg: RefineConfig
+) -> tuple[F64, F64]:
+    """:func:`_register` of every keyframe at once: ``src[i]`` from ``xi0[i]`` (k, 6), one tree
+    query per iteration for all their points, the normal equations summed per keyframe (the same
+    steps and stops as one by one: a keyframe stops where it has fewer than 20 inliers or its step
+    is below 1e-6). Returns the corrections (k, 6) and inlier fractions (k,)."""
+    k = len(src)
+    xi = np.array(xi0, np.float64).reshape(k, 6).copy()
+    fit = np.zeros(k)
+    if k == 0:
+        return xi, fit
+    sizes = np.array([len(s) for s in src])
+    seg = np.repeat(np.arange(k), sizes)
+    S = np.concatenate([np.asarray(s, np.float64).reshape(-1, 3) for s in src])
+    info = np.diag([1 / cfg.anchor_rad**2] * 3 + [1 / cfg.anchor_m**2] * 3)
+    active = sizes > 0
+    for _ in range(cfg.iterations):
+        if not active.any():
+            break
+        sel = active[seg]
+        g_all, P0 = seg[sel], S[sel]
+        R = Rotation.from_rotvec(xi[:, :3]).as_matrix()
+        t = c + xi[:, 3:] - R @ c
+        p = np.einsum("nij,nj->ni", R[g_all], P0) + t[g_all]
+        dist, j = tree.query(p, distance_upper_bound=dmax, workers=-1)
+        ok = np.isfinite(dist)
+        n_ok = np.bincount(g_all, weights=ok, minlength=k)
+        fit[active] = n_ok[active] / sizes[active]
+        active &= n_ok >= 20
+        m = ok & active[g_all]
+        if not m.any():
+            break
+        g = g_all[m]  # sorted: the points are in keyframe order
+        pm = p[m]
+        q, nrm, pp = Q[j[m]], N[j[m]], pm - c
+        r = np.einsum("ij,ij->i", nrm, pm - q)
+        w = np.clip(1.0 - (r / dmax) ** 2, 0.0, None) ** 2  # Tukey biweight
+        J = np.concatenate([np.cross(pp, nrm), nrm], axis=1)
+        Jw = J * (w / cfg.sigma_point_m**2)[:, None]
+        kf, start = np.unique(g, return_index=True)
+        A = np.add.reduceat(Jw[:, :, None] * J[:, None, :], start, axis=0) + info
+        b = -np.add.reduceat(Jw * r[:, None], start, axis=0) - xi[kf] @ info.T
+        step = np.linalg.solve(A, b[:, :, None])[:, :, 0]
+        xi[kf] += step  # first order: the corrections are small (mm, a degree or two)
+        small = (np.linalg.norm(step[:, :3], axis=1) < 1e-6) & (np.linalg.norm(step[:, 3:], axis=1) < 1e-6)
+        active[kf[small]] = False
+    return xi, fit
+
+
 def _median_smooth(V: F64, segments: Sequence[int], window: int) -> F64:
     """Running median of the rows of ``V`` over ``window`` neighbours with the same segment id."""
     if window <= 1:
@@ -163,13 +213,13 @@ def refine_keyframes(
         )
         tree = cKDTree(Q)
         newV = V.copy()
-        for i in range(k):
-            if len(src[i]) < 50:
-                continue
-            xi, f = _register(src[i], V[i], c, Q, N, tree, dmax, cfg)
-            fit[i] = f
-            if f >= cfg.min_fitness:
-                newV[i] = xi
+        use = np.array([len(s) >= 50 for s in src])
+        xi, f = _register_batch(
+            [s for s, u in zip(src, use, strict=True) if u], V[use], c, Q, N, tree, dmax, cfg
+        )
+        fit[use] = f
+        take = np.flatnonzero(use)[f >= cfg.min_fitness]
+        newV[take] = xi[f >= cfg.min_fitness]
         V = _median_smooth(newV, segments, cfg.smooth_window)
     X = [P @ invert(_from_xi(V[i], c)) for i, P in enumerate(priors)]
     return X, fit.tolist(), V

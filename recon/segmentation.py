@@ -174,9 +174,15 @@ def gripper_mask(
     geometry: GripperGeometry = WSG50,
     depth_tol_m: float = 0.004,
     dilate_px: int = 0,
+    rendered: NDArray[np.float32] | None = None,
 ) -> Mask:
-    """Visible gripper pixels (uint8 0/255): rendered gripper not hidden behind observed depth."""
-    g = render_gripper_depth(K, invert(X_WC) @ X_WG, depth_m.shape, geometry, opening_m)  # type: ignore[arg-type]
+    """Visible gripper pixels (uint8 0/255): rendered gripper not hidden behind observed depth.
+    ``rendered``: :func:`render_gripper_depth` of this pose where the caller has it already."""
+    g = (
+        render_gripper_depth(K, invert(X_WC) @ X_WG, depth_m.shape, geometry, opening_m)  # type: ignore[arg-type]
+        if rendered is None
+        else rendered
+    )
     hidden = (depth_m > 0) & (depth_m < g - depth_tol_m)
     m = (g > 0) & ~hidden
     if dilate_px > 0:
@@ -347,11 +353,24 @@ class Segmenter:
         # a drop-out inside the gripper's silhouette is gripper unless the object claims it below:
         # filled from a nearer neighbour (the palm's front face) it would hide a patch of a face
         # seen at a grazing angle (a side grasp's palm: gripper IoU 0.963 -> 0.988)
+        rendered = render_gripper_depth(K, invert(self.X_WC) @ X_WG, depth_m.shape, self.geometry, opening_m)  # type: ignore[arg-type]
         grip_raw = (
-            gripper_mask(depth_m, K, self.X_WC, X_WG, opening_m, self.geometry, c.gripper_depth_tol_m) > 0
+            gripper_mask(
+                depth_m,
+                K,
+                self.X_WC,
+                X_WG,
+                opening_m,
+                self.geometry,
+                c.gripper_depth_tol_m,
+                rendered=rendered,
+            )
+            > 0
         )
         depth_m = fill_invalid(np.ascontiguousarray(depth_m), c.fill_invalid_px)
-        grip = gripper_mask(depth_m, K, self.X_WC, X_WG, opening_m, self.geometry, c.gripper_depth_tol_m)
+        grip = gripper_mask(
+            depth_m, K, self.X_WC, X_WG, opening_m, self.geometry, c.gripper_depth_tol_m, rendered=rendered
+        )
         cand = (depth_m > zr[0]) & (depth_m < zr[1]) & (grip == 0)
         vs, us = np.nonzero(cand)
         z = depth_m[vs, us].astype(np.float64)

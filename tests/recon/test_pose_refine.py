@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from recon.pose_refine import RefineConfig, _median_smooth, interpolate_corrections, polish, refine_keyframes
@@ -101,3 +102,24 @@ def test_polish_recovers_a_small_misalignment() -> None:
     dt, da = pose_error(T, T_true)
     assert dt < 3e-4 and da < np.radians(0.2), (dt, np.degrees(da))
     assert fit > 0.9
+
+
+def test_keyframes_registered_together_step_as_one_by_one() -> None:
+    """:func:`_register_batch` (all keyframes in one query per iteration) gives each keyframe the
+    steps and stops :func:`_register` gives it alone, a keyframe with too few points included."""
+    from scipy.spatial import cKDTree
+
+    from recon.pose_refine import _model, _register, _register_batch
+
+    rng = np.random.default_rng(0)
+    P, _n = _box_surface(rng, 8000)
+    Q, N = _model([P], 0.002)
+    tree, cfg, c = cKDTree(Q), RefineConfig(), Q.mean(axis=0)
+    src = [P[rng.choice(len(P), 600)] + rng.normal(0, 3e-4, (600, 3)) for _ in range(12)]
+    src[4] = src[4][:15]  # fewer than 20 inliers: stops at once
+    xi0 = rng.normal(0, [0.01] * 3 + [0.002] * 3, (12, 6))
+    xi_b, fit_b = _register_batch(src, xi0, c, Q, N, tree, 0.004, cfg)
+    for i in range(12):
+        xi, fit = _register(src[i], xi0[i], c, Q, N, tree, 0.004, cfg)
+        np.testing.assert_allclose(xi_b[i], xi, atol=1e-12)
+        assert fit_b[i] == pytest.approx(fit)
