@@ -217,10 +217,17 @@ def _decimate(
     use_manifold: bool = True,
     open3d: bool = True,
 ) -> tuple[trimesh.Trimesh, dict[str, Any]]:
-    """:func:`recon.decimate.decimate` with this module's repair (close, orient, separate pinches)
-    and checks (:func:`mesh_checks`, and a crossing area below ``max_crossing_area``)."""
-    from recon.crossing import crossing_area_fraction
+    """:func:`recon.decimate.decimate` with this module's repair (close, orient, separate pinches;
+    with a finite ``max_crossing_area``, :func:`recon.crossing.untangle` too) and checks
+    (:func:`mesh_checks`, and a crossing area below ``max_crossing_area``)."""
+    from recon.crossing import crossing_area_fraction, untangle
     from recon.decimate import decimate
+
+    def repair(m: trimesh.Trimesh) -> trimesh.Trimesh:
+        m = _separate_coincident(_close(m, True))
+        if not np.isinf(max_crossing_area):  # a local fold of the collapse smoothed out
+            m.vertices = untangle(m.vertices, m.faces)[0]
+        return m
 
     def check(m: trimesh.Trimesh) -> bool:
         if not mesh_checks(m)["ok"]:
@@ -233,7 +240,7 @@ def _decimate(
         mesh,
         target,
         check=check,
-        repair=lambda m: _separate_coincident(_close(m, True)),
+        repair=repair,
         scales=scales,
         use_manifold=use_manifold,
         open3d=open3d,

@@ -28,10 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.sparse import coo_matrix, csr_matrix
 from scipy.spatial import cKDTree
 
 from recon.backends import FusionInput, frame_points_O
+from recon.crossing import vertex_adjacency
 
 F64 = NDArray[np.float64]
 
@@ -192,7 +192,7 @@ def smooth_normals(verts: F64, faces: NDArray[np.int64], rings: int, like: F64) 
     m = np.zeros_like(V)
     for k in range(3):
         np.add.at(m, F[:, k], fn)
-    A = _adjacency(len(V), F)
+    A = vertex_adjacency(len(V), F)
     for _ in range(rings):
         m = m / np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-12)
         m = m + A @ m
@@ -250,7 +250,7 @@ def undo_crossings(
     touched = np.zeros(len(s), bool)
     if rounds <= 0 or not np.any(s):
         return s, 0, 0
-    ring = _adjacency(len(s), F)
+    ring = vertex_adjacency(len(s), F)
     E = unique_edges(F)
     pe, pf = np.zeros(0, np.int64), np.zeros(0, np.int64)
     changed: NDArray[np.bool_] | None = None
@@ -307,15 +307,6 @@ def _edges_near(V: F64, E: NDArray[np.int64], which: NDArray[np.int64], delta: f
     return np.isin(key(mine), key(around))
 
 
-def _adjacency(n_vertices: int, faces: NDArray[np.int64]) -> csr_matrix:
-    """(V, V) vertex adjacency over the mesh's edges, both directions, entries 1."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    e = np.concatenate([e, e[:, ::-1]])
-    A = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices)).tocsr()
-    A.data[:] = 1.0
-    return A
-
-
 def thin_wall_fraction(points: F64, views: F64, wall_m: float, max_dot: float, sample: int = 20000) -> float:
     """Fraction of (up to ``sample``) observed points with another point within ``wall_m`` that its
     camera saw from the other side (view directions' cosine below ``max_dot``): near 1 on a bowl's
@@ -337,7 +328,7 @@ def spread_shifts(
     """``shift`` (V,) extended from the ``known`` vertices to their neighbours over the mesh's edges:
     ``iterations`` rounds in which each unknown vertex takes the mean of its neighbours' values
     (known ones keep theirs; a vertex no known value reaches keeps 0)."""
-    A = _adjacency(n_vertices, faces)
+    A = vertex_adjacency(n_vertices, faces)
     val = np.where(known, shift, 0.0)
     have = known.astype(np.float64)
     for _ in range(iterations):

@@ -167,11 +167,10 @@ def test_crossing_edges_finds_what_the_exact_test_finds() -> None:
 
 def _undo_full(verts: np.ndarray, faces: np.ndarray, normals: np.ndarray, shift: np.ndarray, rounds: int):
     """:func:`undo_crossings` as it was before the local re-check: every edge cast every round."""
-    from recon.backends.snap import _adjacency
-    from recon.crossing import crossing_vertices
+    from recon.crossing import crossing_vertices, vertex_adjacency
 
     s = np.array(shift, float)
-    ring = _adjacency(len(s), faces)
+    ring = vertex_adjacency(len(s), faces)
     for r in range(rounds):
         bad = crossing_vertices(verts + s[:, None] * normals, faces) & (s != 0)
         if not bad.any():
@@ -204,3 +203,29 @@ def test_undoing_crossings_recasts_only_near_edges_and_gets_the_same() -> None:
     # the edges, each once: as numpy's unique rows
     e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
     np.testing.assert_array_equal(unique_edges(F), np.unique(e, axis=0))
+
+
+def test_untangle_smooths_out_a_local_fold_through_a_wall_and_leaves_a_clean_mesh() -> None:
+    """Four vertices of a 0.9 mm shell's outer sheet pushed 1.4 mm in, through the inner sheet (as a
+    decimation's collapse folds a thin wall): :func:`untangle` moves only the vertices around them,
+    and the shell no longer crosses itself; a mesh that does not cross is returned as it was."""
+    from recon.crossing import crossing_area_fraction, untangle
+
+    outer = trimesh.creation.icosphere(4, 0.03)
+    inner = trimesh.creation.icosphere(4, 0.0291)
+    inner.apply_transform(trimesh.transformations.rotation_matrix(0.03, [1, 2, 3]))  # not radially aligned
+    inner.invert()
+    shell = _union_of(outer, inner)
+    V, F = np.array(shell.vertices), np.asarray(shell.faces)
+    clean, moved = untangle(V, F)
+    assert moved == 0 and np.array_equal(clean, V)
+    top = np.argsort(-V[: len(outer.vertices), 2])[:4]
+    V[top] *= (0.03 - 0.0014) / 0.03
+    assert crossing_area_fraction(V, F) > 0
+    out, moved = untangle(V, F)
+    assert crossing_area_fraction(out, F) == 0.0
+    assert 0 < moved < 0.03 * len(V)  # the fold, the sheet under it, two rings around
+    far = np.ones(len(V), bool)
+    far[top] = False
+    far &= np.linalg.norm(V - V[top].mean(axis=0), axis=1) > 0.01
+    assert np.array_equal(out[far], V[far])
