@@ -16,22 +16,13 @@ from recon.backends import BACKENDS, FusionInput  # noqa: E402
 from recon.backends.neural import NeuralConfig  # noqa: E402
 from recon.mesh import build_mesh  # noqa: E402
 from recon.pipeline import ReconResult, reconstruct  # noqa: E402
+from tests.recon.scenes import look_at  # noqa: E402
 
 R = 0.04
 FINGERS = [  # fake gripper fingers in O (lo, hi), 8 mm off the sphere: they hide part of it from many views
     (np.array([-0.012, 0.048, -0.012]), np.array([0.012, 0.058, 0.075])),
     (np.array([-0.012, -0.058, -0.012]), np.array([0.012, -0.048, 0.075])),
 ]
-
-
-def _look_at(eye: np.ndarray) -> np.ndarray:
-    z = -eye / np.linalg.norm(eye)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    X = np.eye(4)
-    X[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
-    X[:3, 3] = eye
-    return X  # X_OC
 
 
 def _box_t(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -51,7 +42,7 @@ def sphere_scene(n_views: int = 36, size: int = 128, f: float = 300.0, dist: flo
     rgbs, depths, objs, grips, X_CO = [], [], [], [], []
     elev = np.radians(np.resize([-35.0, -10.0, 15.0, 40.0, 65.0, 5.0], n_views))
     for phi, el in zip(np.linspace(0, 2 * np.pi, n_views, endpoint=False), elev, strict=True):
-        X_OC = _look_at(dist * np.array([np.cos(el) * np.cos(phi), np.cos(el) * np.sin(phi), np.sin(el)]))
+        X_OC = look_at(dist * np.array([np.cos(el) * np.cos(phi), np.cos(el) * np.sin(phi), np.sin(el)]))
         o, d = X_OC[:3, 3], d_C @ X_OC[:3, :3].T
         a, b, c = (d * d).sum(-1), (d * o).sum(-1), o @ o - R * R
         disc = b * b - a * c

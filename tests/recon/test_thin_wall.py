@@ -11,19 +11,10 @@ import trimesh
 
 from recon.backends import FusionInput
 from recon.backends.tsdf import TSDFBackend, TSDFConfig
+from tests.recon.scenes import look_at
 
 R, WALL = 0.05, 0.0009
 """Outer radius and wall of the bowl (a hemispherical shell, opening up: z <= 0), m."""
-
-
-def _look_at(eye: np.ndarray) -> np.ndarray:
-    z = -eye / np.linalg.norm(eye)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    X = np.eye(4)
-    X[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
-    X[:3, 3] = eye
-    return X  # X_OC
 
 
 def _sphere_ts(o: np.ndarray, d: np.ndarray, r: float) -> list[np.ndarray]:
@@ -43,7 +34,7 @@ def bowl_scene(n_views: int = 36, size: int = 160, f: float = 400.0, dist: float
     rgbs, depths, objs, grips, X_CO = [], [], [], [], []
     elev = np.radians(np.resize([70.0, -40.0, 45.0, -65.0, 25.0, -15.0], n_views))
     for phi, el in zip(np.linspace(0, 2 * np.pi, n_views, endpoint=False), elev, strict=True):
-        X_OC = _look_at(dist * np.array([np.cos(el) * np.cos(phi), np.cos(el) * np.sin(phi), np.sin(el)]))
+        X_OC = look_at(dist * np.array([np.cos(el) * np.cos(phi), np.cos(el) * np.sin(phi), np.sin(el)]))
         o, d = X_OC[:3, 3], d_C @ X_OC[:3, :3].T
         cand = []
         for t in _sphere_ts(o, d, R) + _sphere_ts(o, d, R - WALL):  # a sphere's surface, below the rim
