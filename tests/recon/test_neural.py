@@ -91,6 +91,8 @@ def test_sphere_behind_fake_gripper_trains_fast_and_closed_within_2mm(sdf_beta: 
     from scipy.spatial import cKDTree
     from trimesh.sample import sample_surface
 
+    # SDF mode's steps cost more (the eikonal term): 500 of them took 62 s of CPU on CI
+    iterations = 500 if sdf_beta == 0.0 else 400
     scene = sphere_scene()
     assert sum(
         int(((g > 0) & (o == 0)).sum()) for g, o in zip(scene.gripper_masks, scene.object_masks, strict=True)
@@ -99,7 +101,7 @@ def test_sphere_behind_fake_gripper_trains_fast_and_closed_within_2mm(sdf_beta: 
         "neural",
         resolution=64,
         coarse_resolution=32,
-        iterations=500,
+        iterations=iterations,
         rays_per_batch=1024,
         gripper_dilate_px=1,
         device="cpu",
@@ -108,8 +110,8 @@ def test_sphere_behind_fake_gripper_trains_fast_and_closed_within_2mm(sdf_beta: 
     )
     res = backend.reconstruct(scene)
     # an iteration budget (no wall-clock cap), so the result does not depend on the load;
-    # the CPU time it takes: ~38 s on this machine
-    assert res.info["iterations"] == 500 and res.info["train_cpu_s"] < 60.0, res.info
+    # the CPU time it takes: ~38 s on this machine in density mode
+    assert res.info["iterations"] == iterations and res.info["train_cpu_s"] < 60.0, res.info
     mesh = build_mesh(res.vertices, res.faces, res.vertex_observed)
     assert mesh.checks["ok"], mesh.checks  # closed, manifold, positive volume
     m = mesh.mesh.copy()
