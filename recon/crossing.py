@@ -194,7 +194,8 @@ def untangle(
             break
         for _ in range(rings):
             bad |= (A @ bad.astype(np.float64)) > 0
+        rows = np.flatnonzero(bad)
         for _ in range(passes):
-            V[bad] = 0.5 * V[bad] + 0.5 * (A @ V)[bad] / deg[bad, None]
+            V[rows] = 0.5 * V[rows] + 0.5 * (A[rows] @ V) / deg[rows, None]
         moved |= bad
     return V, int(moved.sum())

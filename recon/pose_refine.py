@@ -92,37 +92,20 @@ def _model(points: Sequence[F64], voxel: float) -> tuple[F64, F64]:
 def _register(
     src: F64, xi0: F64, c: F64, Q: F64, N: F64, tree: cKDTree, dmax: float, cfg: RefineConfig
 ) -> tuple[F64, float]:
-    """Correction 6-vector of one keyframe (``src`` in the prior's O) from ``xi0``, and its inlier fraction."""
-    info = np.diag([1 / cfg.anchor_rad**2] * 3 + [1 / cfg.anchor_m**2] * 3)
-    xi, fit = xi0.copy(), 0.0
-    for _ in range(cfg.iterations):
-        p = transform_points(_from_xi(xi, c), src)
-        dist, j = tree.query(p, distance_upper_bound=dmax)
-        ok = np.isfinite(dist)
-        fit = float(ok.mean())
-        if ok.sum() < 20:
-            break
-        q, n, pp = Q[j[ok]], N[j[ok]], p[ok] - c
-        r = np.einsum("ij,ij->i", n, p[ok] - q)
-        w = np.clip(1.0 - (r / dmax) ** 2, 0.0, None) ** 2  # Tukey biweight
-        J = np.concatenate([np.cross(pp, n), n], axis=1)
-        Jw = J * (w / cfg.sigma_point_m**2)[:, None]
-        A = Jw.T @ J + info
-        b = -Jw.T @ r - info @ xi
-        step = np.linalg.solve(A, b)
-        xi = xi + step  # first order: the corrections are small (mm, a degree or two)
-        if np.linalg.norm(step[:3]) < 1e-6 and np.linalg.norm(step[3:]) < 1e-6:
-            break
-    return xi, fit
+    """Correction 6-vector of one keyframe (``src`` in the prior's O) from ``xi0``, and its inlier
+    fraction: :func:`_register_batch` of that keyframe alone."""
+    xi, fit = _register_batch([src], np.asarray(xi0, np.float64)[None], c, Q, N, tree, dmax, cfg)
+    return xi[0], float(fit[0])
 
 
 def _register_batch(
     src: Sequence[F64], xi0: F64, c: F64, Q: F64, N: F64, tree: cKDTree, dmax: float, cfg: RefineConfig
 ) -> tuple[F64, F64]:
-    """:func:`_register` of every keyframe at once: ``src[i]`` from ``xi0[i]`` (k, 6), one tree
-    query per iteration for all their points, the normal equations summed per keyframe (the same
-    steps and stops as one by one: a keyframe stops where it has fewer than 20 inliers or its step
-    is below 1e-6). Returns the corrections (k, 6) and inlier fractions (k,)."""
+    """Robust point-to-plane Gauss-Newton registration of every keyframe at once, pulled toward
+    its prior: ``src[i]`` (in the prior's O) from ``xi0[i]`` (k, 6), one tree query per iteration
+    for all their points, the normal equations summed per keyframe (the same steps and stops as
+    one by one: a keyframe stops where it has fewer than 20 inliers or its step is below 1e-6).
+    Returns the corrections (k, 6) and inlier fractions (k,)."""
     k = len(src)
     xi = np.array(xi0, np.float64).reshape(k, 6).copy()
     fit = np.zeros(k)
