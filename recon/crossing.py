@@ -21,13 +21,14 @@ from numpy.typing import NDArray
 F64 = NDArray[np.float64]
 
 
-def raycasting_scene(vertices: F64, faces: NDArray[np.int64]) -> tuple[Any, F64]:
-    """An Open3D ``RaycastingScene`` of the mesh, in coordinates less their mean (float32 then keeps
-    ~1e-8 of the extent), and that mean: rays and points given to it must be shifted by it too."""
+def raycasting_scene(vertices: F64, faces: NDArray[np.int64], center: F64 | None = None) -> tuple[Any, F64]:
+    """An Open3D ``RaycastingScene`` of the mesh, in coordinates less ``center`` (default their mean;
+    float32 then keeps ~1e-8 of the extent), and that centre: rays and points given to it must be
+    shifted by it too."""
     import open3d as o3d
 
     V = np.asarray(vertices, np.float64)
-    c = V.mean(axis=0) if len(V) else np.zeros(3)
+    c = np.asarray(center, np.float64) if center is not None else V.mean(axis=0) if len(V) else np.zeros(3)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(tensor(V - c), tensor(np.asarray(faces, np.int64), np.uint32))
     return scene, c
@@ -88,22 +89,30 @@ def crossing_pairs(
     end_gap: float = 1e-3,
     inside: float = 1e-4,
     min_sine: float = 1e-3,
+    center: F64 | None = None,
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """:func:`crossing_edges` for the given ``edges`` (E, 2) only (each cast through the whole
-    mesh): (indices into ``edges``, indices into ``faces``) of the crossing pairs."""
+    mesh): (indices into ``edges``, indices into ``faces``) of the crossing pairs. ``center``: that
+    of :func:`raycasting_scene`; a caller that casts the same mesh again after moving some vertices
+    passes a fixed one, so the pairs it does not move come out the same (in float32, an edge that
+    grazes a triangle's corner can flip with the shift)."""
     V = np.asarray(vertices, np.float64)
     F = np.asarray(faces, np.int64)
     E = np.asarray(edges, np.int64).reshape(-1, 2)
     if len(F) == 0 or len(E) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    scene, c = raycasting_scene(V, F)
+    scene, c = raycasting_scene(V, F, center)
     Vc = V - c
     a, b = Vc[E[:, 0]], Vc[E[:, 1]]
     d = b - a
     rays = np.concatenate([a + end_gap * d, (1.0 - 2.0 * end_gap) * d], axis=1).astype(np.float32)
-    hit = scene.list_intersections(tensor(rays))
+    # list only the rays that hit something before their end: Embree lists every hit along the
+    # whole line (5 per edge on the YCB bowl, 1.8M), the occlusion test stops at t = 1 and
+    # leaves about a third (most of them graze the edge's own triangles)
+    cast = np.flatnonzero(scene.test_occlusions(tensor(rays), tnear=0.0, tfar=1.0).numpy())
+    hit = scene.list_intersections(tensor(rays[cast]))
     t = hit["t_hit"].numpy()
-    ray = hit["ray_ids"].numpy().astype(np.int64)
+    ray = cast[hit["ray_ids"].numpy().astype(np.int64)]
     prim = hit["primitive_ids"].numpy().astype(np.int64)
     uv = hit["primitive_uvs"].numpy()
     # through the triangle's inside: a ray that only touches its border (an edge lying on a

@@ -46,8 +46,10 @@ class RefineConfig:
     """Model rebuild + registration + smoothing rounds."""
     distances_m: tuple[float, ...] = (0.006, 0.004, 0.003, 0.002)
     """Tukey cut-off (correspondence distance) of each round (m); the last repeats for further rounds."""
-    iterations: int = 5
-    """Gauss-Newton iterations per keyframe and round."""
+    iterations: int = 3
+    """Gauss-Newton iterations per keyframe and round (each round re-linearises from the last; on
+    the YCB bowl's 85 keyframes 3 moved no pose more than 0.09 mm from where 5 put it, in 58 % of
+    the time)."""
     sigma_point_m: float = 0.002
     """Point-to-plane residual scale (m) against which the anchor is weighed."""
     anchor_m: float = 0.004

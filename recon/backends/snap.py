@@ -239,9 +239,10 @@ def undo_crossings(
     not cross itself). Returns the shifts, how many vertices had theirs reduced, and how many
     crossing vertices with a shift were left after the last round.
 
-    After the first round only the edges near the vertices whose shift changed are cast again
-    (midpoint within 1.5 longest edges plus the largest change of them): the others cross the
-    same triangles as before (on the YCB bowl's 230k faces, 9 full checks were 7 s)."""
+    After the first round only the edges that can reach a triangle around a vertex whose shift
+    changed are cast again (:func:`_edges_near`), with those whose earlier crossing was through
+    such a triangle: the others cross the same triangles as before (on the YCB bowl's 224k faces,
+    9 full checks took 4-7 s; the rounds after the first now cast 1-3 % of the edges)."""
     from recon.crossing import crossing_pairs, unique_edges
 
     s = np.array(shift, np.float64)
@@ -254,18 +255,19 @@ def undo_crossings(
     E = unique_edges(F)
     pe, pf = np.zeros(0, np.int64), np.zeros(0, np.int64)
     changed: NDArray[np.bool_] | None = None
-    delta = 0.0
+    c0 = V0.mean(axis=0)
 
     def bad_now() -> NDArray[np.bool_]:
         nonlocal pe, pf
         V = V0 + s[:, None] * normals
         if changed is None:
-            pe, pf = crossing_pairs(V, F, E)
+            pe, pf = crossing_pairs(V, F, E, center=c0)
         else:
-            near = _edges_near(V, E, np.flatnonzero(changed), delta)
+            near = _edges_near(V, E, F, changed)
+            near[pe[changed[F[pf]].any(axis=1)]] = True  # pairs through a triangle that moved
             keep = ~near[pe]
             ids = np.flatnonzero(near)
-            e2, f2 = crossing_pairs(V, F, E[ids])
+            e2, f2 = crossing_pairs(V, F, E[ids], center=c0)
             pe, pf = np.concatenate([pe[keep], ids[e2]]), np.concatenate([pf[keep], f2])
         out = np.zeros(len(s), bool)
         out[E[pe].ravel()] = True
@@ -278,33 +280,29 @@ def undo_crossings(
             return s, int(touched.sum()), 0
         bad |= (ring @ bad.astype(np.float64)) > 0
         bad &= s != 0
-        before = s[bad].copy()
         s[bad] = 0.0 if r == rounds - 1 else 0.5 * s[bad]
-        changed, delta = bad, float(np.abs(before - s[bad]).max(initial=0.0))
+        changed = bad
         touched |= bad
     left = bad_now()
     return s, int(touched.sum()), int(left.sum())
 
 
-def _edges_near(V: F64, E: NDArray[np.int64], which: NDArray[np.int64], delta: float) -> NDArray[np.bool_]:
-    """(E,) mask of the edges whose midpoint lies within ``1.5 * longest edge + delta`` of a vertex
-    in ``which`` (from above: the cells of that size around them and their 26 neighbours)."""
-    a, b = V[E[:, 0]], V[E[:, 1]]
-    mid = 0.5 * (a + b)
-    reach = 1.5 * float(np.linalg.norm(b - a, axis=1).max(initial=0.0)) + delta
-    if len(which) == 0 or reach <= 0:
+def _edges_near(
+    V: F64, E: NDArray[np.int64], F: NDArray[np.int64], moved: NDArray[np.bool_]
+) -> NDArray[np.bool_]:
+    """(E,) mask of the edges that can pass through a triangle holding a ``moved`` vertex (V,), at
+    the positions ``V``, or that hold one: the midpoint lies within half the edge's length plus
+    the longest edge of those triangles of a moved vertex (a segment through a triangle passes
+    within the triangle's longest edge of each of its corners)."""
+    which = np.flatnonzero(moved)
+    if len(which) == 0 or len(E) == 0:
         return np.zeros(len(E), bool)
-    lo = V.min(axis=0)
-    cell = np.floor((V[which] - lo) / reach).astype(np.int64)
-    off = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    around = (cell[:, None, :] + off[None]).reshape(-1, 3)
-    dims = np.floor((V.max(axis=0) - lo) / reach).astype(np.int64) + 3
-
-    def key(q: NDArray[np.int64]) -> NDArray[np.int64]:
-        return ((q[:, 0] + 1) * dims[1] + (q[:, 1] + 1)) * dims[2] + (q[:, 2] + 1)
-
-    mine = np.floor((mid - lo) / reach).astype(np.int64)
-    return np.isin(key(mine), key(around))
+    tri = V[F[moved[F].any(axis=1)]]
+    reach = float(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(initial=0.0))
+    a, b = V[E[:, 0]], V[E[:, 1]]
+    bound = (0.5 * np.linalg.norm(b - a, axis=1) + reach) * (1 + 1e-9)
+    dist, _ = cKDTree(V[which]).query(0.5 * (a + b), distance_upper_bound=float(bound.max()))
+    return np.asarray(dist <= bound)
 
 
 def thin_wall_fraction(points: F64, views: F64, wall_m: float, max_dot: float, sample: int = 20000) -> float:

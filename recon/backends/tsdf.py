@@ -219,23 +219,27 @@ class TSDFBackend:
         # spread the frame order so early frames carve most of the free space, then retire
         # voxels carved far from any surface: later frames only visit the rest
         order = [idx[j] for j in np.argsort((np.arange(len(idx)) * 0.6180339887) % 1.0)]
+        # the voxels still visited (ids and centres, compacted as voxels retire: gathering the
+        # centres of the active ids anew every frame was a fifth of the loop)
         active = np.arange(N)
+        P_act = P
         for step, i in enumerate(order):
             X = inputs.X_CO[i].astype(np.float32)
-            p = P[active] @ X[:3, :3].T + X[:3, 3]
+            p = P_act @ X[:3, :3].T + X[:3, 3]
             z = p[:, 2]
             ok = z > 1e-3
-            zs = np.where(ok, z, 1.0)
+            zs = np.where(ok, z, np.float32(1.0))
             u = np.rint(p[:, 0] / zs * K[0, 0] + K[0, 2]).astype(np.int32)
             v = np.rint(p[:, 1] / zs * K[1, 1] + K[1, 2]).astype(np.int32)
             ok &= (u >= 0) & (u < W) & (v >= 0) & (v < H)
-            sel = active[ok]
-            flat = v[ok] * W + u[ok]
+            loc = np.flatnonzero(ok)  # positions in the active arrays
+            sel = active[loc]
+            flat = v[loc] * W + u[loc]
             d = inputs.depth_m[i].reshape(-1)[flat]
             obj_img = inputs.object_masks[i] > 0
             obj = obj_img.reshape(-1)[flat]
             grip = (inputs.gripper_masks[i] > 0).reshape(-1)[flat]
-            sdf = d - z[ok]
+            sdf = d - z[loc]
             upd = obj & ~grip & (d > 0) & (sdf > -trunc)
             su = sel[upd]
             tsdf[su] += np.clip(sdf[upd] / trunc, -1.0, 1.0)
@@ -253,14 +257,16 @@ class TSDFBackend:
                 nodepth = (d <= 0) & ~guard & ~grip if c.carve_no_return else np.zeros_like(obj)
                 carve = ((d > 0) & (sdf > trunc)) | nodepth
                 free[sel[carve]] += 1
-                far = sel[((d > 0) & (sdf > c.retire_trunc * trunc)) | nodepth]
-                retired = np.zeros(N, bool)
-                retired[far] = weight[far] == 0
+                far = loc[((d > 0) & (sdf > c.retire_trunc * trunc)) | nodepth]
+                retired = np.zeros(len(active), bool)
+                retired[far] = weight[active[far]] == 0
                 if inputs.gripper_volumes_O and step % c.gripper_every == 0:
-                    ing = inputs.gripper_volumes_O[i](P[active].astype(np.float64))
+                    ing = np.flatnonzero(inputs.gripper_volumes_O[i](P_act.astype(np.float64)))
                     free[active[ing]] += 1
-                    retired[active[ing]] = weight[active[ing]] == 0
-                active = active[~retired[active]]
+                    retired[ing] = weight[active[ing]] == 0
+                if retired.any():
+                    stay = ~retired
+                    active, P_act = active[stay], P_act[stay]
             report((step + 1) / len(idx), f"fusing frame {step + 1}/{len(idx)}")
         ray_carved = 0
         if c.carve and c.ray_carve and inputs.free_rays_O is not None and len(inputs.free_rays_O[0]):

@@ -91,8 +91,10 @@ def test_sphere_behind_fake_gripper_trains_fast_and_closed_within_2mm(sdf_beta: 
     from scipy.spatial import cKDTree
     from trimesh.sample import sample_surface
 
-    # SDF mode's steps cost more (the eikonal term): 500 of them took 62 s of CPU on CI
-    iterations = 500 if sdf_beta == 0.0 else 400
+    # budgets with room under the 60 s line on a CPU half as fast as this one: CI took 67 s of
+    # CPU for 500 density steps (47 s here); 300 steps take 31 s here and reach p99 1.0 mm.
+    # SDF mode needs 400 (32 s here; at 250 its p99 radial error is 2.5 mm)
+    iterations = 300 if sdf_beta == 0.0 else 400
     scene = sphere_scene()
     assert sum(
         int(((g > 0) & (o == 0)).sum()) for g, o in zip(scene.gripper_masks, scene.object_masks, strict=True)
@@ -110,7 +112,7 @@ def test_sphere_behind_fake_gripper_trains_fast_and_closed_within_2mm(sdf_beta: 
     )
     res = backend.reconstruct(scene)
     # an iteration budget (no wall-clock cap), so the result does not depend on the load;
-    # the CPU time it takes: ~38 s on this machine in density mode
+    # the CPU time it takes: ~31 s on this machine in density mode
     assert res.info["iterations"] == iterations and res.info["train_cpu_s"] < 60.0, res.info
     mesh = build_mesh(res.vertices, res.faces, res.vertex_observed)
     assert mesh.checks["ok"], mesh.checks  # closed, manifold, positive volume
