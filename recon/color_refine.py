@@ -181,6 +181,72 @@ def _step(
     return float(-(w * J * r).sum() / den)
 
 
+def _turn_keyframes(
+    s0: F64,
+    M0: Sequence[F64],
+    src: Sequence[F64],
+    gray: Sequence[F64],
+    omega: F64,
+    v: F64,
+    Q: F64,
+    GQ: F64,
+    IQ: F64,
+    cfg: TurnConfig,
+) -> F64:
+    """Every keyframe's motion ``s`` along ``(omega, v)`` from ``s0``: up to ``cfg.iterations``
+    :func:`_step` s each (clipped to ``max_turn_rad``; a keyframe stops where its step fails or falls
+    below 1e-5), all keyframes in one tree query per iteration: points ``src[i]`` (in C, intensities
+    ``gray[i]``) placed by ``_motion(s_i) @ M0[i]``."""
+    k = len(src)
+    s = np.array(s0, np.float64)
+    sizes = np.array([len(p) for p in src])
+    seg = np.repeat(np.arange(k), sizes)
+    S, G = np.concatenate(src), np.concatenate(gray)
+    tree = cKDTree(Q)
+    active = np.ones(k, bool)
+    for _ in range(cfg.iterations):
+        if not active.any():
+            break
+        M = np.stack([_motion(s[i], omega, v) @ M0[i] for i in range(k)])
+        sel = active[seg]
+        g, P = seg[sel], S[sel]
+        p = np.einsum("nij,nj->ni", M[g, :3, :3], P) + M[g, :3, 3]
+        dist, j = tree.query(p, distance_upper_bound=cfg.max_dist_m, workers=-1)
+        ok = np.isfinite(dist)
+        cnt = np.bincount(g[ok], minlength=k)
+        active &= cnt >= 50
+        m = ok & active[g]
+        if not m.any():
+            break
+        g, p, gi, j = g[m], p[m], G[sel][m], j[m]
+        r = gi - (IQ[j] + np.einsum("ij,ij->i", GQ[j], p - Q[j]))
+        r -= _group_median(r, g, k)[g]  # each view's brightness offset
+        J = -np.einsum("ij,ij->i", GQ[j], np.cross(omega, p) + v)
+        w = np.clip(1.0 - (r / cfg.intensity_cut) ** 2, 0.0, None) ** 2
+        den = np.bincount(g, weights=w * J * J, minlength=k)
+        num = np.bincount(g, weights=w * J * r, minlength=k)
+        go = active & (den > 1e-12)
+        active &= go
+        ds = np.zeros(k)
+        ds[go] = -num[go] / den[go]
+        s[go] = np.clip(s[go] + ds[go], -cfg.max_turn_rad, cfg.max_turn_rad)
+        active &= np.abs(ds) >= 1e-5
+    return s
+
+
+def _group_median(x: F64, g: NDArray[np.int64], k: int) -> F64:
+    """Median of ``x`` over each group id ``g`` in ``range(k)`` (0 for an empty group), as np.median."""
+    order = np.lexsort((x, g))
+    xs, cnt = x[order], np.bincount(g, minlength=k)
+    start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+    out = np.zeros(k)
+    has = cnt > 0
+    lo = start[has] + (cnt[has] - 1) // 2
+    hi = start[has] + cnt[has] // 2
+    out[has] = 0.5 * (xs[lo] + xs[hi])
+    return out
+
+
 def refine_turns(
     X_CO: Sequence[F64],
     points_C: Sequence[F64],
@@ -215,19 +281,19 @@ def refine_turns(
         placed = [transform_points(_motion(s[i], omega, v) @ M0[i], src[i]) for i in use]
         Q, N, IQ = _coloured_model(placed, [gray[i] for i in use], cfg.model_voxel_m)
         GQ = tangent_gradients(Q, N, IQ, cfg.neighbours)
-        tree = cKDTree(Q)
         new = s.copy()
-        for i in use:
-            si = s[i]
-            for _ in range(cfg.iterations):
-                p = transform_points(_motion(si, omega, v) @ M0[i], src[i])
-                ds = _step(p, gray[i], omega, v, Q, GQ, IQ, tree, cfg)
-                if ds is None:
-                    break
-                si = float(np.clip(si + ds, -cfg.max_turn_rad, cfg.max_turn_rad))
-                if abs(ds) < 1e-5:
-                    break
-            new[i] = si
+        new[use] = _turn_keyframes(
+            s[use],
+            [M0[i] for i in use],
+            [src[i] for i in use],
+            [gray[i] for i in use],
+            omega,
+            v,
+            Q,
+            GQ,
+            IQ,
+            cfg,
+        )
         sm = (
             _steady_creep(new, segments, use)
             if cfg.creep

@@ -125,3 +125,60 @@ def test_align_turn_recovers_a_turn() -> None:
     a = np.degrees(Rotation.from_matrix(E[:3, :3]).as_rotvec()[2])
     assert abs(a + 2.0) < 0.15, info
     assert np.abs(transform_points(E, src) - P[half]).max() < 5e-4
+
+
+def test_turn_steps_of_all_keyframes_at_once_match_one_by_one() -> None:
+    """:func:`_turn_keyframes` (one tree query per iteration for every keyframe) takes the same
+    Gauss-Newton steps and stops as :func:`_step` run per keyframe; a keyframe with too few points
+    near the model keeps where it started; the group medians equal np.median's."""
+    from scipy.spatial import cKDTree
+
+    from recon.color_refine import _coloured_model, _gray, _group_median, _motion, _step, _turn_keyframes
+
+    rng = np.random.default_rng(3)
+    P, N, inten = _cylinder(rng, 20000)
+    cfg = TurnConfig()
+    M0, src, gray = [], [], []
+    for i in range(8):
+        X = np.eye(4)
+        X[:3, :3] = Rotation.from_euler("xz", [np.pi / 2, 0.7 * i]).as_matrix()
+        X[:3, 3] = [0, 0, 0.4]
+        X = X @ _turn(np.radians(0.3 * (i - 4)))
+        seen = (N @ X[:3, :3].T)[:, 2] < -0.3
+        src.append(transform_points(X, P[seen][:1500]))
+        gray.append(_gray(_rgb(inten[seen][:1500] + rng.normal(0, 0.02, min(1500, int(seen.sum()))))))
+        M0.append(invert(X @ _turn(np.radians(0.3 * (4 - i)))))  # each placed with the turn undone wrongly
+    Q, Nq, IQ = _coloured_model([transform_points(M, p) for M, p in zip(M0, src, strict=True)], gray, 0.0015)
+    src[5] = src[5] + [0.0, 0.0, 0.5]  # moved far from the model: no points within reach
+    omega, v, _ = free_direction(Q, Nq, 0.04)
+    GQ = tangent_gradients(Q, Nq, IQ, cfg.neighbours)
+    s0 = np.linspace(-0.002, 0.002, 8)
+    got = _turn_keyframes(s0, M0, src, gray, omega, v, Q, GQ, IQ, cfg)
+    tree = cKDTree(Q)
+    want = s0.copy()
+    for i in range(8):
+        si = s0[i]
+        for _ in range(cfg.iterations):
+            ds = _step(
+                transform_points(_motion(si, omega, v) @ M0[i], src[i]),
+                gray[i],
+                omega,
+                v,
+                Q,
+                GQ,
+                IQ,
+                tree,
+                cfg,
+            )
+            if ds is None:
+                break
+            si = float(np.clip(si + ds, -cfg.max_turn_rad, cfg.max_turn_rad))
+            if abs(ds) < 1e-5:
+                break
+        want[i] = si
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    assert got[5] == s0[5] and np.any(got != s0)
+    x, g = rng.normal(size=101), np.repeat([0, 2, 3], [50, 30, 21])
+    np.testing.assert_array_equal(
+        _group_median(x, g, 4), [np.median(x[g == 0]), 0.0, np.median(x[g == 2]), np.median(x[g == 3])]
+    )
