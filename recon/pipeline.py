@@ -47,9 +47,10 @@ from recon.dataset import (
 )
 from recon.mesh import MeshConfig, build_mesh, load_mesh
 from recon.prompts import Prompt, segment_with_prompts
+from recon.registration import has_kinematics
 from recon.segmentation import Segmenter, SegmenterConfig, gripper_volume_O
 from recon.texture import TextureConfig, bake, write_visual
-from recon.tracking import Tracker, TrackerConfig, has_kinematics
+from recon.tracking import Tracker, TrackerConfig
 from robot.errors import DatasetError
 from robot.transforms import invert, transform_points
 

@@ -54,7 +54,7 @@ def segment_with_prompts(
     pixels whose points agree (``prompt_match_m``) seed the same region growing there.
     Returns uint8 0/255 masks, one per frame in order.
     """
-    from recon.tracking import prior_poses
+    from recon.registration import prior_poses
 
     c = config or SegmenterConfig()
     K = np.asarray(dataset.K)

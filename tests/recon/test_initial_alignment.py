@@ -1,4 +1,4 @@
-"""The initial alignment's tight step (recon.tracking._tight_refine): two partial views of a mug-like
+"""The initial alignment's tight step (recon.initial_alignment._tight_refine): two partial views of a mug-like
 shape, the display's one started 2.5 mm / 1 degree off, are brought together within the noise."""
 
 from __future__ import annotations
@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from recon.tracking import TrackerConfig, _tight_refine
+from recon.initial_alignment import _tight_refine
+from recon.tracking import TrackerConfig
 from robot.transforms import pose_error, transform_points
 
 

@@ -181,12 +181,9 @@ def test_initial_observation_re_estimates_the_grasp_offset(
 ) -> None:
     """An initial observation in the true object frame brings the shifted X_GO estimate back."""
     from recon.dataset import INITIAL_OBSERVATION, write_initial_observation
-    from recon.tracking import (
-        TrackerConfig,
-        _masked_points,
-        align_to_initial,
-        grasp_offsets,
-    )
+    from recon.initial_alignment import align_to_initial
+    from recon.registration import _masked_points, grasp_offsets
+    from recon.tracking import TrackerConfig
     from robot.transforms import transform_points
 
     src = ScanDataset(scan_dir)
