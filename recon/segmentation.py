@@ -427,10 +427,23 @@ def grow_region(
 def gripper_volume_O(
     X_OG: F64, opening_m: float | None, geometry: GripperGeometry = WSG50, margin_m: float = 0.0
 ) -> Callable[[F64], NDArray[np.bool_]]:
-    """A test ``inside(p_O (N, 3) m) -> (N,) bool`` of the gripper's volume placed at ``X_OG``."""
+    """A test ``inside(p_O (N, 3) m) -> (N,) bool`` of the gripper's volume placed at ``X_OG``.
+
+    Only the points inside the box in O around the parts (grown by the margin) are moved into G
+    and tested part by part (the fusion tests every voxel of a 1.5M-voxel grid)."""
     X_GO = invert(X_OG)
+    boxes, cyls = gripper_parts(geometry, opening_m)
+    lo_G = np.min([lo for lo, _ in boxes] + [[x0, -r, -r] for r, x0, _ in cyls], axis=0) - margin_m
+    hi_G = np.max([hi for _, hi in boxes] + [[x1, r, r] for r, _, x1 in cyls], axis=0) + margin_m
+    corners = np.array([[(lo_G, hi_G)[b >> k & 1][k] for k in range(3)] for b in range(8)])
+    c_O = transform_points(X_OG, corners)
+    lo_O, hi_O = c_O.min(axis=0), c_O.max(axis=0)
 
     def inside(p_O: F64) -> NDArray[np.bool_]:
-        return _inside_parts(transform_points(X_GO, p_O), geometry, opening_m, margin_m)
+        p = np.asarray(p_O)
+        out = np.zeros(len(p), dtype=bool)
+        near = np.flatnonzero(np.all((p >= lo_O) & (p <= hi_O), axis=1))
+        out[near] = _inside_parts(transform_points(X_GO, p[near]), geometry, opening_m, margin_m)
+        return out
 
     return inside

@@ -16,7 +16,7 @@ from recon.dataset import ScanDataset
 from recon.metrics import MetricsConfig, evaluate
 from recon.tracking import Tracker, TrackerConfig, has_kinematics
 from robot.errors import DatasetError
-from robot.transforms import invert, make_pose, pose_error, rot_z
+from robot.transforms import invert, make_pose, pose_error, rot_z, transform_points
 from server.commands.recon import register
 
 
@@ -147,3 +147,23 @@ def test_coincident_vertices_are_separated_so_a_position_merge_stays_closed() ->
     assert after["positions_unique"] and after["watertight"]
     assert merged_geometry(fixed).is_watertight
     assert np.abs(fixed.vertices - pinched.vertices).max() < 1e-5
+
+
+def test_gripper_volume_test_equals_the_part_by_part_test_everywhere() -> None:
+    """The gripper volume's box pre-filter in O keeps exactly the points the part tests accept
+    (random poses, a margin, points all around and inside the gripper)."""
+    from scipy.spatial.transform import Rotation
+
+    from recon.segmentation import _inside_parts, gripper_volume_O
+    from robot.gripper import WSG50
+
+    rng = np.random.default_rng(0)
+    for k in range(4):
+        X = np.eye(4)
+        X[:3, :3] = Rotation.random(random_state=k).as_matrix()
+        X[:3, 3] = rng.uniform(-0.05, 0.05, 3)
+        p = rng.uniform(-0.15, 0.15, (200_000, 3))
+        got = gripper_volume_O(X, 0.04, margin_m=0.002)(p)
+        want = _inside_parts(transform_points(invert(X), p), WSG50, 0.04, 0.002)
+        assert want.sum() > 1000
+        np.testing.assert_array_equal(got, want)
