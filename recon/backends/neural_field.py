@@ -143,29 +143,42 @@ class GridField(torch.nn.Module):
     def regularisers(
         self, n: int = 0, generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(density term, colour term)`` over ``n`` random grid points (0: all of them, which costs a
-        pass over the whole grid). Colour: the total variation, the mean squared difference of the
-        raw colour to its +x, +y, +z neighbours. Density mode: the same total variation of the raw
+        """``(density term, colour term)`` over a random box of about ``n`` grid points (0: the whole
+        grid, which costs a pass over it). Colour: the total variation, the mean squared difference of
+        the raw colour to its +x, +y, +z neighbours. Density mode: the same total variation of the raw
         density; SDF mode: the eikonal term ``(|grad s| - 1)^2`` (forward differences, ``s`` per
-        final voxel), which keeps ``s`` a distance (a total variation would flatten it into a fog)."""
+        final voxel), which keeps ``s`` a distance (a total variation would flatten it into a fog).
+        The box (a contiguous crop, its sides in the grid's proportions, at a random place) is an
+        unbiased sample of the grid's terms like random points, but its gradient is a slice, not
+        a scatter into the whole grid, so it costs a fraction of a step."""
         sx, sy, sz = self.shape
-        d = self.density_raw.reshape(-1)
-        c = self.colour_raw.reshape(3, -1)
-        if n <= 0:
-            i = torch.arange((sx - 1) * (sy - 1) * (sz - 1), device=d.device)
-        else:
-            i = torch.randint((sx - 1) * (sy - 1) * (sz - 1), (n,), device=d.device, generator=generator)
-        x, r = i // ((sy - 1) * (sz - 1)), i % ((sy - 1) * (sz - 1))
-        flat = (x * sy + r // (sz - 1)) * sz + r % (sz - 1)
-        colour = d.new_zeros(())
-        diffs = []
-        for off in (sy * sz, sz, 1):
-            diffs.append(d[flat + off] - d[flat])
-            colour = colour + ((c[:, flat + off] - c[:, flat]) ** 2).mean()
+        cells = (sx - 1) * (sy - 1) * (sz - 1)
+        f = 1.0 if n <= 0 or n >= cells else (n / cells) ** (1.0 / 3.0)
+        side = [max(1, min(s - 1, int(round((s - 1) * f)))) for s in self.shape]
+        dev = self.density_raw.device
+        start = [
+            int(torch.randint(s - 1 - c + 1, (), device=dev, generator=generator))
+            for s, c in zip(self.shape, side, strict=True)
+        ]
+        box = tuple(slice(o, o + c + 1) for o, c in zip(start, side, strict=True))
+        d = self.density_raw[0, 0][box]
+        c = self.colour_raw[0][(slice(None), *box)]
+
+        def diffs(g: torch.Tensor) -> list[torch.Tensor]:
+            """Forward differences along the last three axes at the crop's inner points."""
+            base = g[..., :-1, :-1, :-1]
+            return [
+                g[..., 1:, :-1, :-1] - base,
+                g[..., :-1, 1:, :-1] - base,
+                g[..., :-1, :-1, 1:] - base,
+            ]
+
+        colour = torch.stack([(g**2).mean() for g in diffs(c)]).sum()
+        dd = diffs(d)
         if self.sdf_beta is None:
-            return torch.stack([(g**2).mean() for g in diffs]).sum(), colour
+            return torch.stack([(g**2).mean() for g in dd]).sum(), colour
         step = self.spacing / self.unit_m  # grid spacing in final voxels
-        grad = torch.stack(diffs, -1) / step
+        grad = torch.stack(dd, -1) / step
         return ((grad.norm(dim=-1) - 1.0) ** 2).mean(), colour
 
     @torch.no_grad()
@@ -188,7 +201,8 @@ class GridField(torch.nn.Module):
         ijk = torch.round((p - self.lo) / (self.hi - self.lo) * (n - 1)).long()
         inside = ((ijk >= 0) & (ijk < n)).all(-1)
         ijk = torch.minimum(ijk.clamp(min=0), n - 1)
-        return inside & occ[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+        flat = (ijk[:, 0] * self.shape[1] + ijk[:, 1]) * self.shape[2] + ijk[:, 2]
+        return inside & occ.reshape(-1)[flat]  # one flat gather, not three index tensors
 
     @torch.no_grad()
     def grid_points(self) -> torch.Tensor:
