@@ -17,7 +17,9 @@ Per variant: ``floater_rate`` (share of the reconstructed surface, area-sampled,
 5 mm from the reference), ``hole_rate`` (share of the reference surface more than 5 mm
 from the reconstruction), both on the backend's raw surface (before the mesh stage keeps
 the largest component, which would hide detached floaters) placed by the registration of
-the finished mesh; ``chamfer_mm`` of the finished (cleaned, closed) mesh as in
+the finished mesh, and ``floater_out_rate``, the floaters outside the reference (density in free
+space, not walls left inside the object, such as the tunnel (ii)'s transparent gripper rays cut);
+``chamfer_mm`` of the finished (cleaned, closed) mesh as in
 :mod:`bench.recon`; ``train_s``; and, a second floater measure that also sees what stays below
 the mesh level (a fog), ``fog_opacity`` / ``fog_px_rate``: the opacity the field renders on
 held-out frames where they see no object (:func:`rendered_fog`); a hole measure aimed at what (iii)
@@ -115,17 +117,26 @@ def surface_rates(
     inputs: FusionInput | None = None,
     frames: list[int] | None = None,
 ) -> dict[str, float]:
-    """Floater and hole rates (area-sampled, ``tol_m``) of a raw surface placed by ``X_ref_raw``;
+    """Floater and hole rates (area-sampled, ``tol_m``) of a raw surface placed by ``X_ref_raw``
+    (``floater_out_rate``: the floaters outside the reference, in free space);
     with ``inputs`` and ``frames`` also ``gripper_hole_rate``: the hole rate over the reference
     surface some of those frames see behind the gripper (:func:`gripper_hidden`), and the share
     of the reference that is (``gripper_hidden_share``)."""
     r = raw.copy()
     r.apply_transform(X_ref_raw)
     pr = trimesh.sample.sample_surface(r, samples, seed=0)[0]
-    pg = trimesh.sample.sample_surface(reference, samples, seed=1)[0]
-    dr, _ = cKDTree(pg).query(pr, workers=-1)
+    pg, fg = trimesh.sample.sample_surface(reference, samples, seed=1)[:2]
+    dr, jr = cKDTree(pg).query(pr, workers=-1)
     dg, _ = cKDTree(pr).query(pg, workers=-1)
-    out = {"floater_rate": float((dr > tol_m).mean()), "hole_rate": float((dg > tol_m).mean())}
+    # a floater sample outside the reference (off the nearest reference point along its face's
+    # outward normal) is density in free space; one inside is a wall the field left in the
+    # object, e.g. where gripper rays trained as transparent cut a tunnel through it
+    outside = ((pr - pg[jr]) * reference.face_normals[fg[jr]]).sum(1) > 0
+    out = {
+        "floater_rate": float((dr > tol_m).mean()),
+        "floater_out_rate": float(((dr > tol_m) & outside).mean()),
+        "hole_rate": float((dg > tol_m).mean()),
+    }
     if inputs is not None and frames:
         hid = gripper_hidden(transform_points(invert(X_ref_raw), pg), inputs, frames)
         out["gripper_hidden_share"] = float(hid.mean())

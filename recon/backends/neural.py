@@ -86,7 +86,8 @@ class NeuralConfig:
     weight at one point, so the field forms a surface instead of a diffuse fog (without depth
     supervision the fog stays below any fixed mesh level). 0: off."""
     tv_points: int = 65536
-    """Random grid points the TV and eikonal terms are evaluated at per iteration (0: the whole grid)."""
+    """Grid points the TV and eikonal terms are evaluated at per iteration: a box of about this many,
+    at a random place (:meth:`~recon.backends.neural_field.GridField.regularisers`; 0: the whole grid)."""
     init_density: float = 0.01
     """Density mode (``sdf_beta`` 0): starting density per voxel (a faint fog, opacity ~1% per voxel)."""
     sdf_beta: float = 0.0

@@ -154,7 +154,7 @@ class GridField(torch.nn.Module):
         sx, sy, sz = self.shape
         cells = (sx - 1) * (sy - 1) * (sz - 1)
         f = 1.0 if n <= 0 or n >= cells else (n / cells) ** (1.0 / 3.0)
-        side = [max(1, min(s - 1, int(round((s - 1) * f)))) for s in self.shape]
+        side = [max(1, min(s - 1, round((s - 1) * f))) for s in self.shape]
         dev = self.density_raw.device
         start = [
             int(torch.randint(s - 1 - c + 1, (), device=dev, generator=generator))
