@@ -13,7 +13,10 @@ tracked poses. The same frames, masks and poses then train four ``neural`` varia
 - ``iii_gripper``: + gripper-mask pixels left out of the loss;
 - ``iv_depth``: + depth supervision (the full recipe, the backend's default).
 
-Per variant: ``floater_rate`` (share of the reconstructed surface, area-sampled, more than
+Per variant and per way of taking the surface from the trained field (``--surface``, default
+both, one row each: ``density``, the density grid's iso-surface; ``rendered_depth``, the depth
+the field renders at the training frames fused by the TSDF backend, :mod:`recon.backends.neural_fusion`):
+``floater_rate`` (share of the reconstructed surface, area-sampled, more than
 5 mm from the reference), ``hole_rate`` (share of the reference surface more than 5 mm
 from the reconstruction), both on the backend's raw surface (before the mesh stage keeps
 the largest component, which would hide detached floaters) placed by the registration of
@@ -52,7 +55,7 @@ from bench.objects import object_sources
 from bench.recon import _reference, capture_object
 from bench.report import write_results
 from recon.backends import FusionInput
-from recon.backends.neural import NeuralBackend, NeuralConfig, training_frames
+from recon.backends.neural import SURFACES, NeuralBackend, NeuralConfig, training_frames
 from recon.dataset import ScanDataset, read_matrix
 from recon.mesh import MeshConfig, build_mesh, load_mesh
 from recon.metrics import MetricsConfig, evaluate
@@ -263,9 +266,12 @@ def run_object(
     samples: int,
     png_dir: Path | None,
     masks: str = "pipeline",
+    both_surfaces: bool = True,
 ) -> list[dict[str, Any]]:
     """Capture, reconstruct with tsdf, train the four variants and score them (``masks``: see
-    :func:`fusion_input`; the tsdf row always uses the pipeline's)."""
+    :func:`fusion_input`; the tsdf row always uses the pipeline's): one row per variant and surface
+    (``cfg.surface``, and with ``both_surfaces`` also the other way of :data:`SURFACES`, taken from
+    the same trained field)."""
     scan = work / f"scan_{label}"
     if not (scan / "meta.json").is_file():
         capture_object(label, source, scan)
@@ -281,6 +287,7 @@ def run_object(
         {
             "object": label,
             "variant": "tsdf",
+            "surface": "tsdf",
             "masks": "pipeline",
             **score(
                 np.asarray(raw.vertices),
@@ -296,6 +303,7 @@ def run_object(
     ]
     print(rows[-1], flush=True)
     trained: dict[str, NeuralBackend] = {}
+    surfaces = [cfg.surface] + [h for h in SURFACES if h != cfg.surface] if both_surfaces else [cfg.surface]
     for name, switches in VARIANTS.items():
         vc = NeuralConfig(**{**asdict(cfg), **switches})
         b = NeuralBackend(vc)
@@ -305,28 +313,36 @@ def run_object(
         )
         print(f"  {name}: reconstruct {time.perf_counter() - t0:.1f} s {res.info}", flush=True)
         trained[name] = b
-        row = {
-            "object": label,
-            "variant": name,
-            "masks": masks,
-            **score(res.vertices, res.faces, res.vertex_observed, ref, samples, inputs, frames),
-        }
-        # the same rates with the reference placed as for the tsdf row: every variant shares the
-        # poses, so this placement does not depend on how well a poor surface registers
-        tsdf_pose = surface_rates(
-            trimesh.Trimesh(res.vertices, res.faces, process=False),
-            ref,
-            np.asarray(rows[0]["X_ref_raw"]),
-            samples,
-            inputs=inputs,
-            frames=frames,
-        )
-        row.update({f"{k}_tsdf_pose": v for k, v in tsdf_pose.items()})
-        row.update(rendered_fog(b, inputs))
-        row.update({k: res.info[k] for k in ("train_s", "train_cpu_s", "iterations")})
-        row["samples_per_ray"] = res.info["samples_per_ray"]
-        rows.append(row)
-        print(row, flush=True)
+        fog = rendered_fog(b, inputs)
+        for how in surfaces:
+            t1 = time.perf_counter()
+            surf = res if how == vc.surface else b.surface(inputs, how)
+            # the extraction's wall time (for the trained surface: all of reconstruct but training)
+            surface_s = res.info["wall_s"] - res.info["train_s"] if surf is res else time.perf_counter() - t1
+            row = {
+                "object": label,
+                "variant": name,
+                "surface": how,
+                "masks": masks,
+                **score(surf.vertices, surf.faces, surf.vertex_observed, ref, samples, inputs, frames),
+            }
+            # the same rates with the reference placed as for the tsdf row: every variant shares the
+            # poses, so this placement does not depend on how well a poor surface registers
+            tsdf_pose = surface_rates(
+                trimesh.Trimesh(surf.vertices, surf.faces, process=False),
+                ref,
+                np.asarray(rows[0]["X_ref_raw"]),
+                samples,
+                inputs=inputs,
+                frames=frames,
+            )
+            row.update({f"{k}_tsdf_pose": v for k, v in tsdf_pose.items()})
+            row.update(fog)
+            row.update({k: res.info[k] for k in ("train_s", "train_cpu_s", "iterations")})
+            row["surface_s"] = surface_s
+            row["samples_per_ray"] = res.info["samples_per_ray"]
+            rows.append(row)
+            print(row, flush=True)
     if png_dir is not None:
         try:  # a failed picture must not lose the rows
             suffix = "" if masks == "pipeline" else f"_{masks}_masks"
@@ -369,6 +385,14 @@ def main(argv: list[str] | None = None) -> None:
         default="pipeline",
         help="masks the variants train on: the pipeline's segmentation, or the simulator's true masks",
     )
+    ap.add_argument(
+        "--surface",
+        choices=(*SURFACES, "both"),
+        default="both",
+        help="how each variant's surface is taken from its field: the density iso-surface, the fused"
+        " rendered depth (recon.backends.neural_fusion), or both from the same field (one row each;"
+        " the backend's default first)",
+    )
     ap.add_argument("--stack-every", type=float, default=0.0, help="dump stacks every S seconds (0: off)")
     ap.add_argument("--work", type=Path, default=None, help="keep scans and runs here (default: a temp dir)")
     args = ap.parse_args(argv)
@@ -390,6 +414,7 @@ def main(argv: list[str] | None = None) -> None:
         max_train_s=args.max_train_s,
         tv_density=args.tv_density,
         sdf_beta=args.sdf_beta,
+        surface=NeuralConfig.surface if args.surface == "both" else args.surface,
     )
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="bench_neural_") as tmp:
@@ -398,7 +423,11 @@ def main(argv: list[str] | None = None) -> None:
         for label, source in objs:
             print(f"== {label}", flush=True)
             try:
-                rows.extend(run_object(label, source, work, cfg, args.samples, args.png, args.masks))
+                rows.extend(
+                    run_object(
+                        label, source, work, cfg, args.samples, args.png, args.masks, args.surface == "both"
+                    )
+                )
             except Exception as exc:
                 rows.append({"object": label, "error": f"{type(exc).__name__}: {exc}"})
                 print(rows[-1], flush=True)

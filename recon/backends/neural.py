@@ -27,7 +27,10 @@ density), rays sampled inside the object's box (from the masked depth points in 
 cells the occupancy grid keeps. The surface is the ``s = 0`` surface (density mode: the
 ``mesh_level`` iso-surface of the density; marching cubes, padded with empty space, so it is closed), with the gripper's own
 volume emptied, space no camera ray sees counted as inside (as the TSDF path does) and
-enclosed cavities filled. Runs on CUDA when available, with no change.
+enclosed cavities filled. Or (``surface = "rendered_depth"``) the field's rendered depth at the
+training frames, fused by the TSDF backend (:mod:`~recon.backends.neural_fusion`): the surface
+the cameras see of the field, without the walls it holds inside the object. Runs on CUDA when
+available, with no change.
 """
 
 from __future__ import annotations
@@ -128,6 +131,21 @@ class NeuralConfig:
     carve_gripper_volume: bool = True
     """Keep the gripper's own volume (known from kinematics) empty while training and when
     extracting the surface."""
+    surface: str = "density"
+    """How the surface is taken from the trained field: ``density``, the ``mesh_level`` iso-surface
+    of the density grid (with the gripper volume, unseen space and cavities handled as below); or
+    ``rendered_depth``, the field's depth rendered at the training frames and fused by the TSDF
+    backend (:mod:`~recon.backends.neural_fusion`, nerfstudio's ``ns-export tsdf``), which meshes
+    what the cameras see of the field and not the walls it holds inside the object."""
+    surface_opacity: float = 0.5
+    """With ``surface`` ``rendered_depth``: a pixel the field renders at least this opaque is
+    surface, at the depth where its accumulated opacity reaches this value."""
+    surface_frames: int = 30
+    """With ``surface`` ``rendered_depth``: frames rendered and fused (evenly spaced over the
+    training frames; on the cracker box 30 and 60 gave the same surface, Chamfer 0.717 / 0.723 mm)."""
+    surface_stride: int = 2
+    """With ``surface`` ``rendered_depth``: render every this many pixels along both axes (2: a
+    quarter of the rays; the TSDF voxel is larger than two pixels at the scan's distance)."""
     fill_cavities: bool = True
     """Fill enclosed empty cavities of the occupancy before extracting the surface."""
     fill_unseen: bool = True
@@ -151,6 +169,21 @@ class NeuralConfig:
     measured 4x faster than two (OpenMP threads spin waiting for each other)."""
     seed: int = 0
     """Seed of the ray sampling and backgrounds."""
+
+    def __post_init__(self) -> None:
+        if self.surface not in SURFACES:
+            raise InvalidInputError(f"neural: unknown surface {self.surface!r}; known: {', '.join(SURFACES)}")
+        if self.surface_frames < 1 or self.surface_stride < 1:
+            raise InvalidInputError(
+                f"neural: surface_frames and surface_stride must be >= 1, got "
+                f"{self.surface_frames} and {self.surface_stride}"
+            )
+        if not 0.0 < self.surface_opacity < 1.0:
+            raise InvalidInputError(f"neural: surface_opacity must be in (0, 1), got {self.surface_opacity}")
+
+
+SURFACES = ("density", "rendered_depth")
+"""The ways :class:`NeuralBackend` takes the surface from the trained field (``NeuralConfig.surface``)."""
 
 
 def neural_config(values: Mapping[str, Any]) -> NeuralConfig:
@@ -178,6 +211,8 @@ class NeuralBackend:
         self.config = config
         self.field: Any = None
         """The trained :class:`~recon.backends.neural_field.GridField` after :meth:`reconstruct`."""
+        self._trained: tuple[list[int], dict[str, Any], tuple[Any, ...]] | None = None
+        """After :meth:`reconstruct`: the frames used, the pixel pools and the cameras (for :meth:`surface`)."""
 
     def _pools(self, inputs: FusionInput, idx: list[int], lo: F64, hi: F64) -> dict[str, Any]:
         """Per used frame: which pixels train as object / as transparent, and which rays cross the box
@@ -350,7 +385,8 @@ class NeuralBackend:
         train_s, train_cpu_s = time.perf_counter() - t_train, time.process_time() - cpu_train
         self.field = field
         report(0.92, "extracting the surface")
-        verts, faces, observed, colours, mc = self._surface(field, inputs, idx, pools, (K, X_OC, H, W, depth))
+        self._trained = (idx, pools, (K, X_OC, H, W, depth))
+        surf = self.surface(inputs)
         info = {
             "voxel_size_m": vox,
             "grid_shape": list(fine),
@@ -369,10 +405,63 @@ class NeuralBackend:
                 "exclude_gripper": c.exclude_gripper,
                 "depth_weight": c.depth_weight,
             },
-            **mc,
+            "surface": c.surface,
+            **surf.info,
             "wall_s": time.perf_counter() - t0,
         }
+        return BackendResult(surf.vertices, surf.faces, surf.vertex_observed, surf.vertex_colors, info)
+
+    def surface(self, inputs: FusionInput, how: str | None = None) -> BackendResult:
+        """The surface in O of the field :meth:`reconstruct` trained on ``inputs`` (the same
+        inputs), taken as ``how`` says (one of :data:`SURFACES`; default ``config.surface``);
+        ``info`` holds what the extraction counted. Lets a caller compare both ways on one field."""
+        how = how or self.config.surface
+        if how not in SURFACES:
+            raise InvalidInputError(f"neural: unknown surface {how!r}; known: {', '.join(SURFACES)}")
+        if self.field is None or self._trained is None:
+            raise InvalidInputError("neural: no trained field (call reconstruct first)")
+        idx, pools, cams = self._trained
+        if how == "rendered_depth":
+            out = self._fused_surface(self.field, inputs, idx, pools)
+        else:
+            out = self._surface(self.field, inputs, idx, pools, cams)
+        verts, faces, observed, colours, info = out
         return BackendResult(verts, faces, observed, colours, info)
+
+    def _fused_surface(
+        self, field: Any, inputs: FusionInput, idx: list[int], pools: dict[str, Any]
+    ) -> tuple[F64, NDArray[np.int64], NDArray[np.bool_], NDArray[np.uint8] | None, dict[str, Any]]:
+        """``surface = "rendered_depth"``: the TSDF backend's surface of the rendered frames."""
+        import torch
+
+        from recon.backends.neural_fusion import fused_surface
+
+        c = self.config
+        t0 = time.perf_counter()
+        res, frames = fused_surface(
+            field,
+            inputs,
+            idx,
+            pools,
+            c.step_ratio * field.spacing,
+            c.surface_opacity,
+            c.surface_frames,
+            c.surface_stride,
+        )
+        with torch.no_grad():
+            p = torch.as_tensor(res.vertices, dtype=torch.float32, device=field.lo.device)
+            col = field.query_colour(p)
+            colours = (col.clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
+        observed = observed_vertices(res.vertices, inputs, idx)
+        opaque_px = int(sum(int((m > 0).sum()) for m in frames.object_masks))
+        info = {
+            "surface_fusion": {
+                k: res.info[k] for k in ("voxel_size_m", "grid_shape", "seen_voxels", "wall_s")
+            },
+            "rendered_object_pixels": opaque_px,
+            "surface_s": time.perf_counter() - t0,
+        }
+        return res.vertices, res.faces, observed, colours, info
 
     def _surface(
         self, field: Any, inputs: FusionInput, idx: list[int], pools: dict[str, Any], cams: tuple[Any, ...]

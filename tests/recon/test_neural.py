@@ -86,8 +86,12 @@ def test_neural_is_registered() -> None:
     assert b.config.alpha_transparent and b.config.exclude_gripper and b.config.depth_weight > 0
 
 
-@pytest.mark.parametrize("sdf_beta", [0.0, 1.0], ids=["density", "sdf"])
-def test_sphere_behind_fake_gripper_trains_fast_and_closed_within_2mm(sdf_beta: float) -> None:
+@pytest.mark.parametrize(
+    ("sdf_beta", "surface"),
+    [(0.0, "density"), (1.0, "density"), (0.0, "rendered_depth")],
+    ids=["density", "sdf", "rendered_depth"],
+)
+def test_sphere_behind_fake_gripper_trains_fast_and_closed_within_2mm(sdf_beta: float, surface: str) -> None:
     from scipy.spatial import cKDTree
     from trimesh.sample import sample_surface
 
@@ -109,6 +113,9 @@ def test_sphere_behind_fake_gripper_trains_fast_and_closed_within_2mm(sdf_beta: 
         device="cpu",
         threads=1,
         sdf_beta=sdf_beta,
+        surface=surface,
+        surface_frames=36,  # the scene's 128 px frames: every frame, every pixel
+        surface_stride=1,
     )
     res = backend.reconstruct(scene)
     # an iteration budget (no wall-clock cap), so the result does not depend on the load;

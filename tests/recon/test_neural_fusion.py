@@ -1,0 +1,95 @@
+"""The neural backend's rendered-depth surface (:mod:`recon.backends.neural_fusion`): median
+depth through a known field, and the rendered frames it hands the TSDF backend."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from recon.backends.neural_field import GridField, inverse_softplus  # noqa: E402
+from recon.backends.neural_fusion import render_depth, rendered_frames  # noqa: E402
+from recon.backends.neural_render import Rays  # noqa: E402
+from robot.errors import InvalidInputError  # noqa: E402
+from tests.recon.test_neural import sphere_scene  # noqa: E402
+
+LO, HI, N = np.full(3, -0.05), np.full(3, 0.05), 41  # 2.5 mm grid spacing
+WALL_X = 0.01  # grid points beyond this x are dense
+
+
+def slab_field() -> GridField:
+    """Empty space (density ~5e-5 per voxel) for x <= WALL_X, 20 per voxel beyond."""
+    f = GridField(LO, HI, (N, N, N), unit_m=0.0025)
+    x = torch.linspace(-0.05, 0.05, N)[:, None, None].expand(N, N, N)
+    raw = torch.where(x > WALL_X + 1e-6, inverse_softplus(20.0), -10.0)
+    f.density_raw.data = raw[None, None].float().clone()
+    return f
+
+
+def test_median_depth_sits_on_the_wall_and_misses_are_transparent() -> None:
+    f = slab_field()
+    origin = torch.tensor([[-0.3, 0.0, 0.0], [-0.3, 0.02, -0.01], [0.0, -0.3, 0.0]])
+    direction = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-0.5, 1.0, 0.0]])
+    r = render_depth(f, Rays(origin, direction), step_m=0.0005)
+    # rays 0 and 1 run along +x into the dense half: opaque, half-opacity at the wall's ramp
+    # (density rises over the grid cell past WALL_X; 20 per voxel is opaque within 0.1 voxel of it)
+    assert r.opacity[0] > 0.99 and r.opacity[1] > 0.99
+    for k in (0, 1):
+        hit_x = -0.3 + float(r.depth[k])  # unit x-direction: t is the distance along x
+        assert WALL_X < hit_x < WALL_X + 0.0025, hit_x
+    # ray 2 crosses the box only at x <= 0 (entering at y = -0.05, x = -0.125..): it sees nothing
+    assert r.opacity[2] < 0.01 and r.depth[2] == 0.0
+    # the occupancy grid only skips empty cells: the same depths with it
+    r2 = render_depth(f, Rays(origin, direction), step_m=0.0005, occupancy=f.occupancy(1e-3))
+    np.testing.assert_allclose(r2.depth, r.depth, atol=1e-6)
+
+
+def test_rendered_frames_are_the_sphere_where_the_field_is_opaque() -> None:
+    """A field that is the scene's sphere renders object masks equal to the true ones (off the
+    gripper) and depth equal to the true depth, at the pixel stride asked for."""
+    from recon.backends.neural import NeuralBackend, NeuralConfig
+
+    scene = sphere_scene(n_views=6, size=64, f=150.0)
+    f = GridField(np.full(3, -0.06), np.full(3, 0.06), (49, 49, 49), unit_m=0.0025)
+    p = f.grid_points()
+    inside = p.norm(dim=-1) < 0.04
+    f.density_raw.data = torch.where(inside, inverse_softplus(50.0), -10.0)[None, None].float()
+    cfg = NeuralConfig(gripper_dilate_px=0)
+    idx = list(range(6))
+    pools = NeuralBackend(cfg)._pools(scene, idx, f.lo.numpy().astype(float), f.hi.numpy().astype(float))
+    out = rendered_frames(f, scene, idx, pools, step_m=0.0005, max_frames=3, stride=2)
+    assert len(out.depth_m) == 3 and out.depth_m[0].shape == (32, 32)
+    np.testing.assert_allclose(out.K[:2], scene.K[:2] / 2)
+    for k, i in enumerate([0, 2, 5]):  # evenly spaced: frames 0, 2.5 -> 2, 5
+        true_obj = (scene.object_masks[i] > 0)[::2, ::2]
+        got = out.object_masks[k] > 0
+        assert (got != true_obj).mean() < 0.03, (got != true_obj).mean()  # the rim's pixels
+        both = got & true_obj
+        err = np.abs(out.depth_m[k][both] - scene.depth_m[i][::2, ::2][both])
+        assert np.median(err) < 0.001 and np.percentile(err, 90) < 0.003, np.percentile(err, [50, 90])
+        np.testing.assert_array_equal(out.gripper_masks[k] > 0, (scene.gripper_masks[i] > 0)[::2, ::2])
+        np.testing.assert_allclose(out.X_CO[k], scene.X_CO[i])
+
+
+def test_a_field_that_renders_nothing_is_refused_by_name() -> None:
+    from recon.backends.neural import NeuralBackend, NeuralConfig
+
+    scene = sphere_scene(n_views=3, size=32, f=75.0)
+    f = GridField(np.full(3, -0.06), np.full(3, 0.06), (9, 9, 9), unit_m=0.015)  # the 0.01 fog start
+    pools = NeuralBackend(NeuralConfig())._pools(
+        scene, [0, 1, 2], f.lo.numpy().astype(float), f.hi.numpy().astype(float)
+    )
+    with pytest.raises(InvalidInputError, match=r"renders no pixel at least 0\.5 opaque in 3 frames"):
+        rendered_frames(f, scene, [0, 1, 2], pools, step_m=0.005)
+
+
+def test_surface_settings_are_checked() -> None:
+    from recon.backends.neural import NeuralConfig
+
+    with pytest.raises(InvalidInputError, match="unknown surface 'marching'"):
+        NeuralConfig(surface="marching")
+    with pytest.raises(InvalidInputError, match="surface_opacity"):
+        NeuralConfig(surface_opacity=1.5)
+    with pytest.raises(InvalidInputError, match="surface_stride"):
+        NeuralConfig(surface_stride=0)
