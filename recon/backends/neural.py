@@ -131,12 +131,15 @@ class NeuralConfig:
     carve_gripper_volume: bool = True
     """Keep the gripper's own volume (known from kinematics) empty while training and when
     extracting the surface."""
-    surface: str = "density"
-    """How the surface is taken from the trained field: ``density``, the ``mesh_level`` iso-surface
-    of the density grid (with the gripper volume, unseen space and cavities handled as below); or
-    ``rendered_depth``, the field's depth rendered at the training frames and fused by the TSDF
-    backend (:mod:`~recon.backends.neural_fusion`, nerfstudio's ``ns-export tsdf``), which meshes
-    what the cameras see of the field and not the walls it holds inside the object."""
+    surface: str = "rendered_depth"
+    """How the surface is taken from the trained field: ``rendered_depth`` (the default), the
+    field's depth rendered at the training frames and fused by the TSDF backend
+    (:mod:`~recon.backends.neural_fusion`, nerfstudio's ``ns-export tsdf``), which meshes what the
+    cameras see of the field and not the walls it holds inside the object, unseen space inside
+    within the ``unseen_margin_m`` box; or ``density``, the ``mesh_level`` iso-surface of the density
+    grid (with the gripper volume, unseen space and cavities handled as below). The full recipe's
+    Chamfer at 1200 steps (session 9): cracker box 0.80 mm against 1.10, soup can 0.79 against
+    0.83, bowl 1.41 against 1.58 (docs/neural.md)."""
     surface_opacity: float = 0.5
     """With ``surface`` ``rendered_depth``: a pixel the field renders at least this opaque is
     surface, at the depth where its accumulated opacity reaches this value."""
@@ -447,6 +450,7 @@ class NeuralBackend:
             c.surface_opacity,
             c.surface_frames,
             c.surface_stride,
+            object_box(inputs, idx, c.unseen_margin_m, 0.0, pct=0.05) if c.fill_unseen else None,
         )
         with torch.no_grad():
             p = torch.as_tensor(res.vertices, dtype=torch.float32, device=field.lo.device)

@@ -165,9 +165,14 @@ def fused_surface(
     opaque: float = 0.5,
     max_frames: int = 30,
     stride: int = 2,
+    closed_box: tuple[F64, F64] | None = None,
     tsdf: TSDFConfig | None = None,
 ) -> tuple[BackendResult, FusionInput]:
     """The TSDF backend's surface of the field's rendered frames (:func:`rendered_frames`), and
-    those frames."""
+    those frames. The TSDF grid spans the field's box; unseen space counts as inside only within
+    ``closed_box`` (as the density path's unseen fill, ``NeuralConfig.unseen_margin_m``): fog the
+    field keeps where no ray carves it (under the object) must not move the closed face outwards."""
     frames = rendered_frames(field, inputs, idx, pools, step_m, opaque, max_frames, stride)
-    return TSDFBackend(tsdf or TSDFConfig()).reconstruct(frames), frames
+    box = (field.lo.cpu().numpy().astype(np.float64), field.hi.cpu().numpy().astype(np.float64))
+    res = TSDFBackend(tsdf or TSDFConfig()).reconstruct(frames, bounds=box, closed_box=closed_box)
+    return res, frames

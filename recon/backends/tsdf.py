@@ -172,25 +172,47 @@ class TSDFBackend:
         self.config = config
 
     def _grid(
-        self, inputs: FusionInput, idx: list[int], thin: bool = False
+        self,
+        inputs: FusionInput,
+        idx: list[int],
+        thin: bool = False,
+        bounds: tuple[F64, F64] | None = None,
+        closed_box: tuple[F64, F64] | None = None,
     ) -> tuple[F64, float, tuple[int, int, int]]:
         c = self.config
-        P = object_points_O(inputs, idx, "fusion")
-        lo, hi = np.percentile(P, 0.05, axis=0), np.percentile(P, 99.95, axis=0)
-        size = float((hi - lo).max())
+        if bounds is None:
+            P = object_points_O(inputs, idx, "fusion")
+            lo, hi = np.percentile(P, 0.05, axis=0), np.percentile(P, 99.95, axis=0)
+        else:
+            lo, hi = (np.asarray(b, np.float64) for b in bounds)
+        ref_lo, ref_hi = (lo, hi) if closed_box is None else closed_box
+        size = float((np.asarray(ref_hi) - np.asarray(ref_lo)).max())
         vox = c.voxel_size_m or float(np.clip(size / c.voxels_across, c.min_voxel_m, c.max_voxel_m))
         if thin:
             vox = min(vox, c.thin_voxel_m)
-        lo = lo - c.margin_m
-        hi = hi + c.margin_m
+        if bounds is None:
+            lo = lo - c.margin_m
+            hi = hi + c.margin_m
         shape = tuple(int(s) for s in np.ceil((hi - lo) / vox).astype(int) + 1)
         if int(np.prod(shape)) > c.max_voxels:
             vox *= (np.prod(shape) / c.max_voxels) ** (1 / 3) * 1.01
             shape = tuple(int(s) for s in np.ceil((hi - lo) / vox).astype(int) + 1)
         return lo, vox, (shape[0], shape[1], shape[2])
 
-    def reconstruct(self, inputs: FusionInput, progress: Progress | None = None) -> BackendResult:
-        """Fuse the frames and extract the zero level set by marching cubes (vertices in O)."""
+    def reconstruct(
+        self,
+        inputs: FusionInput,
+        progress: Progress | None = None,
+        *,
+        bounds: tuple[F64, F64] | None = None,
+        closed_box: tuple[F64, F64] | None = None,
+    ) -> BackendResult:
+        """Fuse the frames and extract the zero level set by marching cubes (vertices in O).
+
+        ``bounds``: the grid's corners ``(lo, hi)`` in O (default: the masked points' 0.05-99.95
+        percentiles plus ``margin_m``). ``closed_box``: unseen space counts as inside only within
+        this box (default: everywhere in the grid); the voxel size then follows its size. The
+        neural backend fuses its rendered frames with both (:mod:`recon.backends.neural_fusion`)."""
         from skimage.measure import marching_cubes
 
         c = self.config
@@ -201,7 +223,7 @@ class TSDFBackend:
             raise InvalidInputError("fusion: no frames")
         idx = sorted(set(np.linspace(0, n - 1, min(n, c.max_frames)).round().astype(int).tolist()))
         thin = thin_wall_fraction(*observed_points(inputs, idx, 1500), c.thin_wall_m, c.thin_max_dot)
-        origin, vox, shape = self._grid(inputs, idx, thin >= c.thin_fraction)
+        origin, vox, shape = self._grid(inputs, idx, thin >= c.thin_fraction, bounds, closed_box)
         trunc = c.thin_trunc_m if thin >= c.thin_fraction else max(c.trunc_voxels * vox, c.min_trunc_m)
         ii, jj, kk = np.meshgrid(*(np.arange(s, dtype=np.float32) for s in shape), indexing="ij")
         P = (
@@ -277,7 +299,10 @@ class TSDFBackend:
         field = np.ones(N, np.float32)
         field[seen] = tsdf[seen] / weight[seen]
         if c.carve:
-            field[~seen & (free == 0)] = -1.0
+            unseen_inside = ~seen & (free == 0)
+            if closed_box is not None:
+                unseen_inside &= ((closed_box[0] <= P) & (closed_box[1] >= P)).all(1)
+            field[unseen_inside] = -1.0
         else:
             field[~seen] = 1.0
         vol = field.reshape(shape)
