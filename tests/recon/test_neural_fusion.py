@@ -93,3 +93,28 @@ def test_surface_settings_are_checked() -> None:
         NeuralConfig(surface_opacity=1.5)
     with pytest.raises(InvalidInputError, match="surface_stride"):
         NeuralConfig(surface_stride=0)
+
+
+def test_tsdf_grid_bounds_and_the_box_unseen_space_closes_in() -> None:
+    """``TSDFBackend.reconstruct(bounds=, closed_box=)``: the grid spans ``bounds``; unseen space
+    (the sphere's inside) counts as inside only within ``closed_box``."""
+    import trimesh
+
+    from recon.backends import BackendResult
+    from recon.backends.snap import SnapConfig
+    from recon.backends.tsdf import TSDFBackend, TSDFConfig
+
+    scene = sphere_scene(n_views=12)
+    lo, hi = np.full(3, -0.06), np.full(3, 0.06)
+    backend = TSDFBackend(TSDFConfig(snap=SnapConfig(enabled=False)))
+    full = backend.reconstruct(scene, bounds=(lo, hi), closed_box=(lo, hi))
+    np.testing.assert_allclose(full.info["grid_origin_O"], lo)
+    top_open = backend.reconstruct(scene, bounds=(lo, hi), closed_box=(lo, np.array([0.06, 0.06, 0.0])))
+
+    def volume(r: BackendResult) -> float:
+        return float(abs(trimesh.Trimesh(r.vertices, r.faces).volume))
+
+    sphere = 4 / 3 * np.pi * 0.04**3
+    assert abs(volume(full) / sphere - 1) < 0.1, volume(full) / sphere
+    # above z = 0 only the truncation band inside the observed surface stays inside: a shell
+    assert volume(top_open) / sphere < 0.75, volume(top_open) / sphere
