@@ -5,8 +5,8 @@ the density grid, which also turns every wall the field holds inside the object 
 transparent gripper rays left, the inside of a fog) into surface. This path meshes what the field
 shows from the cameras instead:
 
-1. Every training frame is rendered at the pixels whose ray crosses the field's box
-   (:func:`render_depth`, no gradients): a pixel the field renders at least ``opaque`` opaque is
+1. Up to ``max_frames`` of the training frames (evenly spaced) are rendered at every
+   ``stride``-th pixel whose ray crosses the field's box (:func:`render_depth`, no gradients): a pixel the field renders at least ``opaque`` opaque is
    an object pixel at its *median* depth (where the accumulated opacity crosses ``opaque``,
    which does not blur a surface and the fog in front of it into a depth between them); a
    more transparent one sees free space through the whole box.
