@@ -161,24 +161,48 @@ def _coloured_model(placed: Sequence[F64], gray: Sequence[F64], voxel: float) ->
     return np.asarray(pc.points), np.asarray(pc.normals), np.asarray(pc.colors)[:, 0]
 
 
+def _group_steps(
+    p: F64,
+    gi: F64,
+    g: NDArray[np.int64],
+    k: int,
+    omega: F64,
+    v: F64,
+    Q: F64,
+    GQ: F64,
+    IQ: F64,
+    tree: cKDTree,
+    cfg: TurnConfig,
+) -> F64:
+    """One Gauss-Newton step along ``(omega, v)`` for each of ``k`` point groups (group ids ``g``)
+    of points ``p`` (intensities ``gi``) against the model, in one tree query: the intensity
+    residual to the model's plane at the nearest model point, less the group's median (its view's
+    brightness offset), Tukey-weighted. NaN for a group with fewer than 50 matched points or no
+    gradient along the motion."""
+    dist, j = tree.query(p, distance_upper_bound=cfg.max_dist_m, workers=-1)
+    ok = np.isfinite(dist)
+    cnt = np.bincount(g[ok], minlength=k)
+    m = ok & (cnt >= 50)[g]
+    g, p, gi, j = g[m], p[m], gi[m], j[m]
+    r = gi - (IQ[j] + np.einsum("ij,ij->i", GQ[j], p - Q[j]))
+    r -= _group_median(r, g, k)[g]
+    J = -np.einsum("ij,ij->i", GQ[j], np.cross(omega, p) + v)
+    w = np.clip(1.0 - (r / cfg.intensity_cut) ** 2, 0.0, None) ** 2
+    den = np.bincount(g, weights=w * J * J, minlength=k)
+    num = np.bincount(g, weights=w * J * r, minlength=k)
+    out = np.full(k, np.nan)
+    go = (cnt >= 50) & (den > 1e-12)
+    out[go] = -num[go] / den[go]
+    return out
+
+
 def _step(
     p: F64, gi: F64, omega: F64, v: F64, Q: F64, GQ: F64, IQ: F64, tree: cKDTree, cfg: TurnConfig
 ) -> float | None:
-    """Gauss-Newton step along ``(omega, v)`` of points ``p`` (intensities ``gi``) against the model."""
-    dist, j = tree.query(p, distance_upper_bound=cfg.max_dist_m)
-    ok = np.isfinite(dist)
-    if ok.sum() < 50:
-        return None
-    p, gi, j = p[ok], gi[ok], j[ok]
-    pred = IQ[j] + np.einsum("ij,ij->i", GQ[j], p - Q[j])
-    r = gi - pred
-    r -= np.median(r)  # the shading's brightness offset of this view
-    J = -np.einsum("ij,ij->i", GQ[j], np.cross(omega, p) + v)
-    w = np.clip(1.0 - (r / cfg.intensity_cut) ** 2, 0.0, None) ** 2
-    den = float((w * J * J).sum())
-    if den <= 1e-12:
-        return None
-    return float(-(w * J * r).sum() / den)
+    """Gauss-Newton step along ``(omega, v)`` of points ``p`` (intensities ``gi``) against the model
+    (:func:`_group_steps` of one group); None where it fails."""
+    ds = _group_steps(p, gi, np.zeros(len(p), np.int64), 1, omega, v, Q, GQ, IQ, tree, cfg)[0]
+    return None if np.isnan(ds) else float(ds)
 
 
 def _turn_keyframes(
@@ -195,8 +219,8 @@ def _turn_keyframes(
 ) -> F64:
     """Every keyframe's motion ``s`` along ``(omega, v)`` from ``s0``: up to ``cfg.iterations``
     :func:`_step` s each (clipped to ``max_turn_rad``; a keyframe stops where its step fails or falls
-    below 1e-5), all keyframes in one tree query per iteration: points ``src[i]`` (in C, intensities
-    ``gray[i]``) placed by ``_motion(s_i) @ M0[i]``."""
+    below 1e-5), all keyframes in one tree query per iteration (:func:`_group_steps`): points
+    ``src[i]`` (in C, intensities ``gray[i]``) placed by ``_motion(s_i) @ M0[i]``."""
     k = len(src)
     s = np.array(s0, np.float64)
     sizes = np.array([len(p) for p in src])
@@ -211,26 +235,11 @@ def _turn_keyframes(
         sel = active[seg]
         g, P = seg[sel], S[sel]
         p = np.einsum("nij,nj->ni", M[g, :3, :3], P) + M[g, :3, 3]
-        dist, j = tree.query(p, distance_upper_bound=cfg.max_dist_m, workers=-1)
-        ok = np.isfinite(dist)
-        cnt = np.bincount(g[ok], minlength=k)
-        active &= cnt >= 50
-        m = ok & active[g]
-        if not m.any():
-            break
-        g, p, gi, j = g[m], p[m], G[sel][m], j[m]
-        r = gi - (IQ[j] + np.einsum("ij,ij->i", GQ[j], p - Q[j]))
-        r -= _group_median(r, g, k)[g]  # each view's brightness offset
-        J = -np.einsum("ij,ij->i", GQ[j], np.cross(omega, p) + v)
-        w = np.clip(1.0 - (r / cfg.intensity_cut) ** 2, 0.0, None) ** 2
-        den = np.bincount(g, weights=w * J * J, minlength=k)
-        num = np.bincount(g, weights=w * J * r, minlength=k)
-        go = active & (den > 1e-12)
+        ds = _group_steps(p, G[sel], g, k, omega, v, Q, GQ, IQ, tree, cfg)
+        go = active & np.isfinite(ds)
         active &= go
-        ds = np.zeros(k)
-        ds[go] = -num[go] / den[go]
         s[go] = np.clip(s[go] + ds[go], -cfg.max_turn_rad, cfg.max_turn_rad)
-        active &= np.abs(ds) >= 1e-5
+        active &= np.abs(np.where(go, ds, 0.0)) >= 1e-5
     return s
 
 
