@@ -663,25 +663,28 @@ class Steps:
                 X_GO = self._measured_offset(k, X_GO)
                 X_WO = X @ X_GO
                 X_place = place_flipped_pose(X, self.geometry, self._turn_centre(X, X_WO)) if flipped else X
+                entry = {
+                    "index": k,
+                    "X_WG": X.tolist(),
+                    "X_GO_estimate": X_GO.tolist(),
+                    # X_WG^-1 X_WO of the stage estimate, before the display's in-hand correction
+                    "X_GO_kinematic": X_GO_kinematic.tolist(),
+                    "attempts": attempt + 1,
+                }
                 self.set_phase(name, "place_flipped" if flipped else "place", k)
                 try:
-                    self.put_down(name, X_place)
-                except PlanningError:
-                    if not flipped:
-                        raise
-                    X_place = X
-                    self.put_down(name, X_place)
-                writer.meta.grasps.append(
-                    {
-                        "index": k,
-                        "X_WG": X.tolist(),
-                        "X_GO_estimate": X_GO.tolist(),
-                        # X_WG^-1 X_WO of the stage estimate, before the display's in-hand correction
-                        "X_GO_kinematic": X_GO_kinematic.tolist(),
-                        "X_WG_place": X_place.tolist(),
-                        "attempts": attempt + 1,
-                    }
-                )
+                    try:
+                        self.put_down(name, X_place)
+                    except PlanningError:
+                        if not flipped:
+                            raise
+                        X_place = X
+                        self.put_down(name, X_place)
+                except (GraspError, PlanningError):
+                    # the display's frames are in the dataset: its grasp is recorded, without a place
+                    writer.meta.grasps.append({**entry, "placed": False})
+                    raise
+                writer.meta.grasps.append({**entry, "X_WG_place": X_place.tolist()})
                 return X, X_place @ invert(X) @ X_WO
             tried.append(X)
             self.retries += 1
