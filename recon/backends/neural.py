@@ -435,27 +435,17 @@ class NeuralBackend:
         self, field: Any, inputs: FusionInput, idx: list[int], pools: dict[str, Any]
     ) -> tuple[F64, NDArray[np.int64], NDArray[np.bool_], NDArray[np.uint8] | None, dict[str, Any]]:
         """``surface = "rendered_depth"``: the TSDF backend's surface of the rendered frames."""
-        import torch
-
-        from recon.backends.neural_fusion import fused_surface
+        from recon.backends.neural_fusion import fused_surface, rendered_frames
 
         c = self.config
         t0 = time.perf_counter()
-        res, frames = fused_surface(
-            field,
-            inputs,
-            idx,
-            pools,
-            c.step_ratio * field.spacing,
-            c.surface_opacity,
-            c.surface_frames,
-            c.surface_stride,
-            object_box(inputs, idx, c.unseen_margin_m, 0.0, pct=0.05) if c.fill_unseen else None,
+        step = c.step_ratio * field.spacing
+        frames = rendered_frames(
+            field, inputs, idx, pools, step, c.surface_opacity, c.surface_frames, c.surface_stride
         )
-        with torch.no_grad():
-            p = torch.as_tensor(res.vertices, dtype=torch.float32, device=field.lo.device)
-            col = field.query_colour(p)
-            colours = (col.clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
+        closed = object_box(inputs, idx, c.unseen_margin_m, 0.0, pct=0.05) if c.fill_unseen else None
+        res = fused_surface(field, frames, closed)
+        colours = _vertex_colours(field, res.vertices)
         observed = observed_vertices(res.vertices, inputs, idx)
         opaque_px = int(sum(int((m > 0).sum()) for m in frames.object_masks))
         info = {
@@ -508,10 +498,7 @@ class NeuralBackend:
             raise InvalidInputError("neural: the trained field holds no surface (check masks and poses)")
         verts, faces, _, _ = marching_cubes(vol, level=level, spacing=(vox, vox, vox), allow_degenerate=True)
         verts = np.asarray(verts, np.float64) - vox + lo
-        with torch.no_grad():
-            p = torch.as_tensor(verts, dtype=torch.float32, device=field.lo.device)
-            _, col = field.query(p)
-            colours = (col.clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
+        colours = _vertex_colours(field, verts)
         observed = observed_vertices(verts, inputs, idx)
         return (
             verts,
@@ -525,3 +512,13 @@ class NeuralBackend:
                 "unseen_voxels_filled": unseen,
             },
         )
+
+
+def _vertex_colours(field: Any, verts: F64) -> NDArray[np.uint8]:
+    """The field's colour at surface vertices (V, 3) in O, as uint8 RGB."""
+    import torch
+
+    with torch.no_grad():
+        p = torch.as_tensor(verts, dtype=torch.float32, device=field.lo.device)
+        col = field.query_colour(p)
+    return np.asarray((col.clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8))

@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from recon.backends import BackendResult, FusionInput
 from recon.backends.tsdf import TSDFBackend, TSDFConfig
 from robot.errors import InvalidInputError
+from robot.transforms import invert
 
 F64 = NDArray[np.float64]
 
@@ -44,6 +45,8 @@ class RenderedDepth:
     depth: NDArray[np.float32]
     """(B,) camera-frame z (m) where the accumulated opacity first reaches the threshold; 0 where
     it never does."""
+    t_far: NDArray[np.float32]
+    """(B,) camera-frame z (m) where the ray leaves the field's box."""
 
 
 def render_depth(
@@ -63,7 +66,7 @@ def render_depth(
         n_max = int(torch.ceil((length / dt).max()).item()) if B else 0
         if n_max == 0:
             z = np.zeros(B, np.float32)
-            return RenderedDepth(z, z.copy())
+            return RenderedDepth(z, z.copy(), t_far.cpu().numpy())
         k = torch.arange(n_max, device=rays.origin.device, dtype=torch.float32)
         t = t_near[:, None] + (k[None] + 0.5) * dt[:, None]  # (B, S)
         keep = t < t_far[:, None]
@@ -77,7 +80,7 @@ def render_depth(
         hit = opacity >= opaque
         first = torch.argmax((acc >= opaque).to(torch.int8), dim=1)
         depth = torch.where(hit, t.gather(1, first[:, None])[:, 0], torch.zeros_like(opacity))
-        return RenderedDepth(opacity.cpu().numpy(), depth.cpu().numpy())
+        return RenderedDepth(opacity.cpu().numpy(), depth.cpu().numpy(), t_far.cpu().numpy())
 
 
 def rendered_frames(
@@ -98,7 +101,7 @@ def rendered_frames(
     frames' colour and poses."""
     import torch
 
-    from recon.backends.neural_render import pixel_rays, ray_box
+    from recon.backends.neural_render import pixel_rays
 
     H, W = inputs.depth_m[0].shape
     keep = sorted(set(np.linspace(0, len(idx) - 1, min(len(idx), max_frames)).round().astype(int).tolist()))
@@ -113,9 +116,7 @@ def rendered_frames(
     out = (slot[f_all] * h + v // stride) * w + u // stride  # flat index into the rendered frames
     dev = field.lo.device
     K = torch.as_tensor(inputs.K, dtype=torch.float32, device=dev)
-    X_OC = torch.as_tensor(
-        np.stack([np.linalg.inv(inputs.X_CO[i]) for i in idx]), dtype=torch.float32, device=dev
-    )
+    X_OC = torch.as_tensor(np.stack([invert(inputs.X_CO[i]) for i in idx]), dtype=torch.float32, device=dev)
     occ = field.occupancy(1e-3)
     depth = np.zeros(len(keep) * h * w, np.float32)
     obj = np.zeros(len(keep) * h * w, bool)
@@ -129,10 +130,9 @@ def rendered_frames(
             torch.as_tensor(v[sl], device=dev),
         )
         r = render_depth(field, rays, step_m, opaque, occ)
-        _, t_far = ray_box(rays, field.lo, field.hi)
         hit = r.opacity >= opaque
         # transparent: free through the whole box (a return 1 cm behind its far side)
-        depth[out[sl]] = np.where(hit, r.depth, t_far.cpu().numpy() + 0.01)
+        depth[out[sl]] = np.where(hit, r.depth, r.t_far + 0.01)
         obj[out[sl]] = hit
     if not obj.any():
         raise InvalidInputError(
@@ -158,21 +158,13 @@ def rendered_frames(
 
 def fused_surface(
     field: Any,
-    inputs: FusionInput,
-    idx: list[int],
-    pools: dict[str, Any],
-    step_m: float,
-    opaque: float = 0.5,
-    max_frames: int = 30,
-    stride: int = 2,
+    frames: FusionInput,
     closed_box: tuple[F64, F64] | None = None,
     tsdf: TSDFConfig | None = None,
-) -> tuple[BackendResult, FusionInput]:
-    """The TSDF backend's surface of the field's rendered frames (:func:`rendered_frames`), and
-    those frames. The TSDF grid spans the field's box; unseen space counts as inside only within
-    ``closed_box`` (as the density path's unseen fill, ``NeuralConfig.unseen_margin_m``): fog the
-    field keeps where no ray carves it (under the object) must not move the closed face outwards."""
-    frames = rendered_frames(field, inputs, idx, pools, step_m, opaque, max_frames, stride)
+) -> BackendResult:
+    """The TSDF backend's surface of the field's rendered ``frames`` (:func:`rendered_frames`). The
+    TSDF grid spans the field's box; unseen space counts as inside only within ``closed_box`` (as the
+    density path's unseen fill, ``NeuralConfig.unseen_margin_m``): fog the field keeps where no ray
+    carves it (under the object) must not move the closed face outwards."""
     box = (field.lo.cpu().numpy().astype(np.float64), field.hi.cpu().numpy().astype(np.float64))
-    res = TSDFBackend(tsdf or TSDFConfig()).reconstruct(frames, bounds=box, closed_box=closed_box)
-    return res, frames
+    return TSDFBackend(tsdf or TSDFConfig()).reconstruct(frames, bounds=box, closed_box=closed_box)
