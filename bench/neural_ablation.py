@@ -31,6 +31,8 @@ behind the gripper (:func:`gripper_hidden`). The TSDF row gives the same scores 
 ``--masks truth`` trains the variants on the simulator's true masks instead of the pipeline's
 (which leave a few % of each frame's object pixels out, and (ii)-(iv) train those as transparent).
 ``--png`` writes renders of the four trained fields side by side (two training views).
+``--variants`` trains only the named ones; ``--init-density`` sets the fog every variant's grid
+starts from (default: the backend's), the prior of the space no ray trains (docs/neural.md).
 """
 
 from __future__ import annotations
@@ -267,11 +269,12 @@ def run_object(
     png_dir: Path | None,
     masks: str = "pipeline",
     both_surfaces: bool = True,
+    variants: list[str] | None = None,
 ) -> list[dict[str, Any]]:
     """Capture, reconstruct with tsdf, train the four variants and score them (``masks``: see
     :func:`fusion_input`; the tsdf row always uses the pipeline's): one row per variant and surface
     (``cfg.surface``, and with ``both_surfaces`` also the other way of :data:`SURFACES`, taken from
-    the same trained field)."""
+    the same trained field; ``variants``: the names of :data:`VARIANTS` to train, default all)."""
     scan = work / f"scan_{label}"
     if not (scan / "meta.json").is_file():
         capture_object(label, source, scan)
@@ -305,6 +308,8 @@ def run_object(
     trained: dict[str, NeuralBackend] = {}
     surfaces = [cfg.surface] + [h for h in SURFACES if h != cfg.surface] if both_surfaces else [cfg.surface]
     for name, switches in VARIANTS.items():
+        if variants is not None and name not in variants:
+            continue
         vc = NeuralConfig(**{**asdict(cfg), **switches})
         b = NeuralBackend(vc)
         t0 = time.perf_counter()
@@ -373,6 +378,18 @@ def main(argv: list[str] | None = None) -> None:
         " (there the backend's default 0.01 kept (i)-(iii) a soft fog)",
     )
     ap.add_argument(
+        "--init-density",
+        type=float,
+        default=NeuralConfig.init_density,
+        help="starting density per voxel of every variant's grid (density mode): the prior that space"
+        " no ray trains keeps",
+    )
+    ap.add_argument(
+        "--variants",
+        default=None,
+        help=f"comma-separated variants to train (default all: {', '.join(VARIANTS)})",
+    )
+    ap.add_argument(
         "--sdf-beta",
         type=float,
         default=NeuralConfig.sdf_beta,
@@ -406,6 +423,11 @@ def main(argv: list[str] | None = None) -> None:
         objs = [o for o in objs if o[0] in keep]
     if args.quick:
         objs = objs[:1]
+    variants = args.variants.split(",") if args.variants else None
+    if variants is not None and set(variants) - set(VARIANTS):
+        ap.error(
+            f"unknown variant(s) {', '.join(sorted(set(variants) - set(VARIANTS)))}; known: {', '.join(VARIANTS)}"
+        )
     cfg = NeuralConfig(
         resolution=args.resolution,
         coarse_resolution=args.resolution // 2,
@@ -413,6 +435,7 @@ def main(argv: list[str] | None = None) -> None:
         rays_per_batch=args.rays,
         max_train_s=args.max_train_s,
         tv_density=args.tv_density,
+        init_density=args.init_density,
         sdf_beta=args.sdf_beta,
         surface=NeuralConfig.surface if args.surface == "both" else args.surface,
     )
@@ -425,7 +448,15 @@ def main(argv: list[str] | None = None) -> None:
             try:
                 rows.extend(
                     run_object(
-                        label, source, work, cfg, args.samples, args.png, args.masks, args.surface == "both"
+                        label,
+                        source,
+                        work,
+                        cfg,
+                        args.samples,
+                        args.png,
+                        args.masks,
+                        args.surface == "both",
+                        variants,
                     )
                 )
             except Exception as exc:

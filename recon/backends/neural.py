@@ -91,8 +91,14 @@ class NeuralConfig:
     tv_points: int = 65536
     """Grid points the TV and eikonal terms are evaluated at per iteration: a box of about this many,
     at a random place (:meth:`~recon.backends.neural_field.GridField.regularisers`; 0: the whole grid)."""
-    init_density: float = 0.01
-    """Density mode (``sdf_beta`` 0): starting density per voxel (a faint fog, opacity ~1% per voxel)."""
+    init_density: float = 0.03
+    """Density mode (``sdf_beta`` 0): starting density per (final) voxel, a uniform fog (3 %
+    opacity per voxel). It is the prior of space no ray trains: the inside of the object and,
+    without alpha-transparent training, the free space only background pixels see. At 0.01 the
+    inside read as half-transparent, so (ii)/(iii) of the ablation rendered walls deep inside and
+    holes (cracker box (ii) Chamfer 3.86 mm, floaters 0.262, holes 0.175); at 0.1 1200 steps did not
+    carve the free space (fog opacity 0.18 on held-out frames, floaters 0.41); at 0.03 1.88 mm,
+    0.095, 0.029, with the full recipe unchanged (0.82 mm against 0.80; session 10, docs/neural.md)."""
     sdf_beta: float = 0.0
     """SDF mode (VolSDF's density on the grid, :mod:`~recon.backends.neural_field`): the Laplace
     scale in final voxels over which the density steps from 0 to ``1 / sdf_beta``; 0 (the default):

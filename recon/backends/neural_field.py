@@ -12,7 +12,7 @@ rays costs one gather.
   the grid is refined.
 - Colour: ``sigmoid(raw)``, view-independent RGB in [0, 1] (the scans are lit diffusely;
   the texture stage bakes the final colours from the images anyway).
-- The grid starts as a faint uniform fog (``init_density`` per voxel, as a NeRF field starts):
+- The grid starts as a uniform fog (``init_density`` per voxel, as a NeRF field starts):
   nothing but the loss removes it, which is what the ablation's variant (i) shows.
 - SDF mode (``sdf_beta`` set, VolSDF's density on a grid): the raw grid is a signed distance
   ``s`` in final voxels (positive outside) and ``sigma = Psi_beta(-s) / beta`` with ``Psi_beta``
@@ -55,7 +55,7 @@ class GridField(torch.nn.Module):
         hi: NDArray[np.float64],
         shape: tuple[int, int, int],
         unit_m: float,
-        init_density: float = 0.01,
+        init_density: float = 0.03,
         device: str | torch.device = "cpu",
         sdf_beta: float | None = None,
     ) -> None:

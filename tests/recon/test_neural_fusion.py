@@ -76,7 +76,8 @@ def test_a_field_that_renders_nothing_is_refused_by_name() -> None:
     from recon.backends.neural import NeuralBackend, NeuralConfig
 
     scene = sphere_scene(n_views=3, size=32, f=75.0)
-    f = GridField(np.full(3, -0.06), np.full(3, 0.06), (9, 9, 9), unit_m=0.015)  # the 0.01 fog start
+    # a faint fog (0.01 per voxel: 13 % opacity along the box diagonal, the longest ray)
+    f = GridField(np.full(3, -0.06), np.full(3, 0.06), (9, 9, 9), unit_m=0.015, init_density=0.01)
     pools = NeuralBackend(NeuralConfig())._pools(
         scene, [0, 1, 2], f.lo.numpy().astype(float), f.hi.numpy().astype(float)
     )
