@@ -424,10 +424,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.quick:
         objs = objs[:1]
     variants = args.variants.split(",") if args.variants else None
-    if variants is not None and set(variants) - set(VARIANTS):
-        ap.error(
-            f"unknown variant(s) {', '.join(sorted(set(variants) - set(VARIANTS)))}; known: {', '.join(VARIANTS)}"
-        )
+    unknown = sorted(set(variants or ()) - set(VARIANTS))
+    if unknown:
+        ap.error(f"unknown variant(s) {', '.join(unknown)}; known: {', '.join(VARIANTS)}")
     cfg = NeuralConfig(
         resolution=args.resolution,
         coarse_resolution=args.resolution // 2,

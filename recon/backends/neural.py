@@ -95,7 +95,7 @@ class NeuralConfig:
     """Density mode (``sdf_beta`` 0): starting density per (final) voxel, a uniform fog (3 %
     opacity per voxel). It is the prior of space no ray trains: the inside of the object and,
     without alpha-transparent training, the free space only background pixels see. At 0.01 the
-    inside read as half-transparent, so (ii)/(iii) of the ablation rendered walls deep inside and
+    inside read as mostly transparent (40 % opaque through the box at 160 grid points), so (ii)/(iii) of the ablation rendered walls deep inside and
     holes (cracker box (ii) Chamfer 3.86 mm, floaters 0.262, holes 0.175); at 0.1 1200 steps did not
     carve the free space (fog opacity 0.18 on held-out frames, floaters 0.41); at 0.03 1.88 mm,
     0.095, 0.029, with the full recipe unchanged (0.82 mm against 0.80; session 10, docs/neural.md)."""
