@@ -480,17 +480,27 @@ class Steps:
         self.cell.gripper_open()
         self.held = None
         self._sync()
+        self._run(self._retreat())
+
+    def _retreat(self) -> JointTrajectory:
+        """The open gripper's way back from a place: along -x of G by ``approach_m``, out the way it
+        came in even if a finger grazes; near the edge of the arm's reach (the line's last waypoint
+        missed IK by 1.4 mm on the soup can's stage place) by half and a quarter of that."""
         X = self.planner.fk(self.cell.joint_positions())
-        back = _backed_off(X, cfg.approach_m)
-        try:
-            retreat = self.planner.line(
-                self.cell.joint_positions(),
-                back,
-                allowed=[*self._object_pairs(), *self._finger_support_pairs()],
-            )
-        except PlanningError:  # out the way it came in, even if a finger grazes
-            retreat = self.planner.line(self.cell.joint_positions(), back, check_collisions=False)
-        self._run(retreat)
+        allowed = [*self._object_pairs(), *self._finger_support_pairs()]
+        last: PlanningError | None = None
+        for fraction in (1.0, 0.5, 0.25):
+            back = _backed_off(X, fraction * self.config.approach_m)
+            for check in (True, False):
+                try:
+                    q = self.cell.joint_positions()
+                    if check:
+                        return self.planner.line(q, back, allowed=allowed)
+                    return self.planner.line(q, back, check_collisions=False)
+                except PlanningError as exc:
+                    last = exc
+        assert last is not None
+        raise last
 
     def _finger_support_pairs(self) -> list[Pair]:
         """Fingers against the supports: allowed where a grasp or a place ends close to them."""
