@@ -54,7 +54,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from bench.objects import object_sources
-from bench.recon import _reference, capture_object
+from bench.recon import _reference, capture_by_loop, capture_object
 from bench.report import write_results
 from recon.backends import FusionInput
 from recon.backends.neural import SURFACES, NeuralBackend, NeuralConfig, training_frames
@@ -62,7 +62,7 @@ from recon.dataset import ScanDataset, read_matrix
 from recon.mesh import MeshConfig, build_mesh, load_mesh
 from recon.metrics import MetricsConfig, evaluate
 from recon.pipeline import ReconConfig, _read_masks, reconstruct
-from recon.segmentation import gripper_volume_O
+from recon.segmentation import gripper_depths, gripper_volume_O
 from robot.transforms import invert, transform_points
 
 VARIANTS: dict[str, dict[str, Any]] = {
@@ -72,6 +72,21 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "iv_depth": {"alpha_transparent": True, "exclude_gripper": True},
 }
 """Recipe switches per variant (the rest of :class:`NeuralConfig` is shared)."""
+
+EXTRA_VARIANTS: dict[str, dict[str, Any]] = {
+    "iii_free_space": {
+        "alpha_transparent": True,
+        "exclude_gripper": True,
+        "gripper_free_space": True,
+        "depth_weight": 0.0,
+    },
+}
+"""Variants ``--variants`` can name beyond the four (not run by default): ``iii_free_space``, (iii)
+with the gripper pixels' rays trained as transparent in front of the rendered gripper
+(``NeuralConfig.gripper_free_space``)."""
+
+CAPTURES = ("scripted", "loop")
+"""How :func:`run_object` scans an object (``--capture``)."""
 
 
 def fusion_input(ds: ScanDataset, run: Path, masks: str = "pipeline") -> FusionInput:
@@ -87,8 +102,18 @@ def fusion_input(ds: ScanDataset, run: Path, masks: str = "pipeline") -> FusionI
         gripper_volume_O(invert(X) @ X_CW @ r.X_WG_array, r.gripper_width_m)
         for X, r in zip(X_CO, ds.records, strict=True)
     ]
+    depths = gripper_depths(
+        ds.K, X_CW, [r.X_WG_array for r in ds.records], [r.gripper_width_m for r in ds.records], objs[0].shape
+    )
     return FusionInput(
-        ds.K, [ds.rgb(i) for i in range(n)], [ds.depth(i) for i in range(n)], objs, grips, X_CO, vols
+        ds.K,
+        [ds.rgb(i) for i in range(n)],
+        [ds.depth(i) for i in range(n)],
+        objs,
+        grips,
+        X_CO,
+        vols,
+        gripper_depths=depths,
     )
 
 
@@ -182,6 +207,50 @@ def score(
     return row
 
 
+def _held_out(backend: NeuralBackend, inputs: FusionInput, views: int) -> list[int]:
+    """``views`` frames the backend did not train on, evenly spread over the held-out ones."""
+    n = len(inputs.X_CO)
+    held = sorted(set(range(n)) - set(training_frames(n, backend.config.max_frames)))
+    if not held:
+        return []
+    return [held[int(k)] for k in np.linspace(0, len(held) - 1, views + 2)[1:-1].round()]
+
+
+def _render_pixels(
+    backend: NeuralBackend, inputs: FusionInput, f: int, pixels: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rendered opacity (P,) and colour over black (P, 3) of frame ``f``'s pixels (P, 2) (rows,
+    columns), and which of them have a ray that crosses the field's box (the others render
+    transparent)."""
+    import torch
+
+    from recon.backends.neural_render import pixel_rays, ray_box, render
+
+    field, c = backend.field, backend.config
+    dev = field.lo.device
+    K = torch.as_tensor(inputs.K, dtype=torch.float32, device=dev)
+    X = torch.as_tensor(invert(inputs.X_CO[f]), dtype=torch.float32, device=dev)[None]
+    v = torch.as_tensor(pixels[:, 0], device=dev)
+    u = torch.as_tensor(pixels[:, 1], device=dev)
+    op, rgb, crosses = np.zeros(len(pixels)), np.zeros((len(pixels), 3)), np.zeros(len(pixels), bool)
+    with torch.no_grad():
+        t_near, t_far = ray_box(pixel_rays(K, X, torch.zeros_like(u), u, v), field.lo, field.hi)
+        hit = torch.nonzero(t_near < t_far).squeeze(1)
+        crosses[hit.cpu().numpy()] = True
+        for s0 in range(0, len(hit), 16384):
+            sl = hit[s0 : s0 + 16384]
+            r = render(
+                field,
+                pixel_rays(K, X, torch.zeros_like(u[sl]), u[sl], v[sl]),
+                c.step_ratio * field.spacing,
+                None,
+                jitter=False,
+            )
+            op[sl.cpu().numpy()] = r.opacity.cpu().numpy()
+            rgb[sl.cpu().numpy()] = r.rgb.cpu().numpy()
+    return op, rgb, crosses
+
+
 def rendered_fog(
     backend: NeuralBackend, inputs: FusionInput, views: int = 3, object_px: int = 2, gripper_px: int = 3
 ) -> dict[str, float]:
@@ -191,37 +260,50 @@ def rendered_fog(
     every variant). ``fog_opacity``: their mean rendered opacity; ``fog_px_rate``: the share of
     them rendered more than half opaque. A floater or fog off the object shows here even where
     it stays below the mesh level (``floater_rate`` sees only the extracted surface)."""
-    import torch
-
-    from recon.backends.neural_render import pixel_rays, ray_box, render
-
-    field, c = backend.field, backend.config
-    n = len(inputs.X_CO)
-    held = sorted(set(range(n)) - set(training_frames(n, c.max_frames)))
-    if not held:
+    frames = _held_out(backend, inputs, views)
+    if not frames:
         return {"fog_opacity": float("nan"), "fog_px_rate": float("nan")}
-    frames = [held[int(k)] for k in np.linspace(0, len(held) - 1, views + 2)[1:-1].round()]
-    H, W = inputs.depth_m[0].shape
-    dev = field.lo.device
-    K = torch.as_tensor(inputs.K, dtype=torch.float32, device=dev)
-    vv, uu = np.mgrid[0:H, 0:W]
     ops = []
     for f in frames:
         out = ndimage.binary_dilation(inputs.object_masks[f] > 0, iterations=object_px)
         out |= ndimage.binary_dilation(inputs.gripper_masks[f] > 0, iterations=gripper_px)
-        u = torch.as_tensor(uu[~out], device=dev)
-        v = torch.as_tensor(vv[~out], device=dev)
-        X = torch.as_tensor(invert(inputs.X_CO[f]), dtype=torch.float32, device=dev)[None]
-        with torch.no_grad():
-            rays = pixel_rays(K, X, torch.zeros_like(u), u, v)
-            t_near, t_far = ray_box(rays, field.lo, field.hi)
-            hit = torch.nonzero(t_near < t_far).squeeze(1)
-            for s0 in range(0, len(hit), 16384):
-                sl = hit[s0 : s0 + 16384]
-                sub = pixel_rays(K, X, torch.zeros_like(u[sl]), u[sl], v[sl])
-                ops.append(render(field, sub, c.step_ratio * field.spacing, None, jitter=False).opacity.cpu())
-    op = torch.cat(ops).numpy() if ops else np.zeros(0)
+        op, _, crosses = _render_pixels(backend, inputs, f, np.argwhere(~out))
+        ops.append(op[crosses])
+    op = np.concatenate(ops)
     return {"fog_opacity": float(op.mean()), "fog_px_rate": float((op > 0.5).mean())}
+
+
+def rendered_object(
+    backend: NeuralBackend, inputs: FusionInput, views: int = 3, object_px: int = 2, gripper_px: int = 3
+) -> dict[str, float]:
+    """How the trained field renders the object where a held-out frame sees it: over its object
+    mask shrunk by ``object_px``, off its gripper mask grown by ``gripper_px`` (the same pixels for
+    every variant). ``object_opacity``: their mean rendered opacity; ``object_hole_px_rate``: the
+    share rendered less than half opaque (a hole in the rendering, also where the extracted surface
+    closes it); ``object_psnr``: the PSNR (dB) of the rendered colour against the frame's. What
+    (ii)'s transparent gripper rays do to the surface the fingers hide in some views shows here as
+    a speckled, part-transparent texture even where ``hole_rate`` (5 mm) sees no hole."""
+    frames = _held_out(backend, inputs, views)
+    if not frames:
+        return {
+            "object_opacity": float("nan"),
+            "object_hole_px_rate": float("nan"),
+            "object_psnr": float("nan"),
+        }
+    ops, errs = [], []
+    for f in frames:
+        obj = ndimage.binary_erosion(inputs.object_masks[f] > 0, iterations=object_px)
+        obj &= ~ndimage.binary_dilation(inputs.gripper_masks[f] > 0, iterations=gripper_px)
+        px = np.argwhere(obj)
+        op, rgb, _ = _render_pixels(backend, inputs, f, px)
+        ops.append(op)
+        errs.append(((rgb - inputs.rgb[f][px[:, 0], px[:, 1]] / 255.0) ** 2).mean(1))
+    op, err = np.concatenate(ops), np.concatenate(errs)
+    return {
+        "object_opacity": float(op.mean()),
+        "object_hole_px_rate": float((op < 0.5).mean()),
+        "object_psnr": float(-10.0 * np.log10(max(err.mean(), 1e-12))),
+    }
 
 
 def renders(
@@ -270,16 +352,21 @@ def run_object(
     masks: str = "pipeline",
     both_surfaces: bool = True,
     variants: list[str] | None = None,
+    capture: str = "scripted",
 ) -> list[dict[str, Any]]:
     """Capture, reconstruct with tsdf, train the four variants and score them (``masks``: see
     :func:`fusion_input`; the tsdf row always uses the pipeline's): one row per variant and surface
     (``cfg.surface``, and with ``both_surfaces`` also the other way of :data:`SURFACES`, taken from
-    the same trained field; ``variants``: the names of :data:`VARIANTS` to train, default all)."""
-    scan = work / f"scan_{label}"
+    the same trained field; ``variants``: the names of :data:`VARIANTS` and :data:`EXTRA_VARIANTS` to
+    train, default the four of :data:`VARIANTS`)."""
+    scan = work / f"scan_{label}" if capture == "scripted" else work / f"scan_{label}_loop"
     if not (scan / "meta.json").is_file():
-        capture_object(label, source, scan)
+        if capture == "scripted":
+            capture_object(label, source, scan)
+        else:
+            capture_by_loop(label, source, scan)
     ds = ScanDataset(scan)
-    run = work / f"recon_{label}"
+    run = work / f"recon_{label}" if capture == "scripted" else work / f"recon_{label}_loop"
     t0 = time.perf_counter()
     rep = reconstruct(ds, run, ReconConfig(texture_enabled=False)).report  # no texture: scored on geometry
     ref = _reference(source)
@@ -292,6 +379,7 @@ def run_object(
             "variant": "tsdf",
             "surface": "tsdf",
             "masks": "pipeline",
+            "capture": capture,
             **score(
                 np.asarray(raw.vertices),
                 np.asarray(raw.faces),
@@ -307,7 +395,8 @@ def run_object(
     print(rows[-1], flush=True)
     trained: dict[str, NeuralBackend] = {}
     surfaces = [cfg.surface] + [h for h in SURFACES if h != cfg.surface] if both_surfaces else [cfg.surface]
-    for name, switches in VARIANTS.items():
+    chosen = {**VARIANTS, **{k: v for k, v in EXTRA_VARIANTS.items() if variants and k in variants}}
+    for name, switches in chosen.items():
         if variants is not None and name not in variants:
             continue
         vc = NeuralConfig(**{**asdict(cfg), **switches})
@@ -318,17 +407,24 @@ def run_object(
         )
         print(f"  {name}: reconstruct {time.perf_counter() - t0:.1f} s {res.info}", flush=True)
         trained[name] = b
-        fog = rendered_fog(b, inputs)
+        fog = {**rendered_fog(b, inputs), **rendered_object(b, inputs)}
         for how in surfaces:
             t1 = time.perf_counter()
             surf = res if how == vc.surface else b.surface(inputs, how)
             # the extraction's wall time (for the trained surface: all of reconstruct but training)
             surface_s = res.info["wall_s"] - res.info["train_s"] if surf is res else time.perf_counter() - t1
+            # the raw surface, for a look at where its floaters and holes are (work/surfaces_LABEL/)
+            keep = work / (f"surfaces_{label}" if capture == "scripted" else f"surfaces_{label}_loop")
+            keep.mkdir(exist_ok=True)
+            trimesh.Trimesh(surf.vertices, surf.faces, process=False).export(
+                keep / f"{name}_{how}_{masks}.ply"
+            )
             row = {
                 "object": label,
                 "variant": name,
                 "surface": how,
                 "masks": masks,
+                "capture": capture,
                 **score(surf.vertices, surf.faces, surf.vertex_observed, ref, samples, inputs, frames),
             }
             # the same rates with the reference placed as for the tsdf row: every variant shares the
@@ -350,7 +446,9 @@ def run_object(
             print(row, flush=True)
     if png_dir is not None:
         try:  # a failed picture must not lose the rows
-            suffix = "" if masks == "pipeline" else f"_{masks}_masks"
+            suffix = ("" if masks == "pipeline" else f"_{masks}_masks") + (
+                "" if capture == "scripted" else "_loop"
+            )
             png = renders(trained, inputs, png_dir / f"neural_ablation_{label}{suffix}.png")
             print(f"  renders: {png}", flush=True)
         except Exception as exc:
@@ -387,7 +485,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--variants",
         default=None,
-        help=f"comma-separated variants to train (default all: {', '.join(VARIANTS)})",
+        help=f"comma-separated variants to train (default the four: {', '.join(VARIANTS)}; also"
+        f" {', '.join(EXTRA_VARIANTS)})",
     )
     ap.add_argument(
         "--sdf-beta",
@@ -410,6 +509,13 @@ def main(argv: list[str] | None = None) -> None:
         " rendered depth (recon.backends.neural_fusion), or both from the same field (one row each;"
         " the backend's default first)",
     )
+    ap.add_argument(
+        "--capture",
+        choices=CAPTURES,
+        default="scripted",
+        help="how each object is scanned: the scripted single top grasp and wrist turn (bench.recon), or"
+        " the autonomous scan loop (two near-perpendicular display grasps and regrasps, the product's scan)",
+    )
     ap.add_argument("--stack-every", type=float, default=0.0, help="dump stacks every S seconds (0: off)")
     ap.add_argument("--work", type=Path, default=None, help="keep scans and runs here (default: a temp dir)")
     args = ap.parse_args(argv)
@@ -424,9 +530,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.quick:
         objs = objs[:1]
     variants = args.variants.split(",") if args.variants else None
-    unknown = sorted(set(variants or ()) - set(VARIANTS))
+    unknown = sorted(set(variants or ()) - set(VARIANTS) - set(EXTRA_VARIANTS))
     if unknown:
-        ap.error(f"unknown variant(s) {', '.join(unknown)}; known: {', '.join(VARIANTS)}")
+        ap.error(f"unknown variant(s) {', '.join(unknown)}; known: {', '.join([*VARIANTS, *EXTRA_VARIANTS])}")
     cfg = NeuralConfig(
         resolution=args.resolution,
         coarse_resolution=args.resolution // 2,
@@ -456,6 +562,7 @@ def main(argv: list[str] | None = None) -> None:
                         args.masks,
                         args.surface == "both",
                         variants,
+                        args.capture,
                     )
                 )
             except Exception as exc:

@@ -212,6 +212,35 @@ def capture_object(
     raise GraspError(f"no scripted grasp could scan {label} ({'; '.join(failures)})")
 
 
+def capture_by_loop(label: str, source: str, dataset_dir: Path, seed: int = 0) -> Any:
+    """Scan one object with the autonomous scan loop (:func:`robot.sim.scan_run.run_sim`: the bin
+    pick, the two near-perpendicular display grasps, regrasps while the confidence map says surface
+    is unseen) into ``dataset_dir``; returns the loop's :class:`~robot.procedure.ObjectReport`.
+    A scan that fails raises :class:`~robot.errors.GraspError` with the loop's reason."""
+    import shutil
+    import tempfile
+
+    from bench.objects import DEFAULT_DENSITY_KG_M3
+    from robot.errors import GraspError
+    from robot.sim.scan_run import SimRunConfig, run_sim
+
+    cfg = SimRunConfig(
+        objects=(source,), masses_kg=(_mass(label, source),), density_kg_m3=DEFAULT_DENSITY_KG_M3, seed=seed
+    )
+    with tempfile.TemporaryDirectory(prefix="scancell-loop-") as tmp:
+        res = run_sim(cfg, tmp)
+        done = [r for r in res.reports if r.outcome == "scanned" and r.dataset_dir is not None]
+        if not done:
+            reasons = (
+                "; ".join(f"{r.name}: {r.outcome} ({r.reason})" for r in res.reports) or "no object picked"
+            )
+            raise GraspError(f"the scan loop could not scan {label}: {reasons}")
+        if dataset_dir.exists():
+            shutil.rmtree(dataset_dir)
+        shutil.move(str(done[0].dataset_dir), dataset_dir)
+        return done[0]
+
+
 def grasp_plans(source: str, cfg: Any) -> list[tuple[str, float, Any]]:
     """(kind, stage yaw deg, grasp function) the scripted scan of ``source`` tries in turn: the top
     grasp, then rim grasps (:func:`robot.sim.scripted_grasps.scripted_grasp_plans`); an object whose

@@ -48,7 +48,7 @@ from recon.dataset import (
 from recon.mesh import MeshConfig, build_mesh, load_mesh
 from recon.prompts import Prompt, segment_with_prompts
 from recon.registration import has_kinematics
-from recon.segmentation import Segmenter, SegmenterConfig, gripper_volume_O
+from recon.segmentation import Segmenter, SegmenterConfig, gripper_depths, gripper_volume_O
 from recon.texture import TextureConfig, bake, write_visual
 from recon.tracking import Tracker, TrackerConfig
 from robot.errors import DatasetError
@@ -299,7 +299,8 @@ def reconstruct(
             if cfg.backend == "tsdf"
             else list(range(n))
         )
-        vols = []
+        vols: list[Callable[[np.ndarray], np.ndarray]] = []
+        depths: list[Callable[[], np.ndarray]] = []
         if kin:
             X_CW = invert(ds.X_WC)
             vols = [
@@ -308,6 +309,10 @@ def reconstruct(
                 )
                 for i in use
             ]
+            recs = [ds.records[i] for i in use]
+            depths = gripper_depths(
+                ds.K, X_CW, [r.X_WG_array for r in recs], [r.gripper_width_m for r in recs], objs[0].shape
+            )
         rays = None
         if kin and (run.info.get("tracking", {}).get("initial_alignment") or {}).get("applied"):
             # the tracked O is the initial observation's (tracking re-estimated grasp 0 from it)
@@ -322,8 +327,9 @@ def reconstruct(
             [objs[i] for i in use],
             [grips[i] for i in use],
             [X_CO[i] for i in use],
-            vols,
-            rays,
+            gripper_volumes_O=vols,
+            free_rays_O=rays,
+            gripper_depths=depths,
         )
         res = backend.reconstruct(inputs, progress=run._sub)
         trimesh.Trimesh(res.vertices, res.faces, vertex_colors=res.vertex_colors, process=False).export(

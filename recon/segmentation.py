@@ -15,8 +15,9 @@ Masks are (H, W) uint8 0/255; depth is float32 metres (0 = invalid); pixels (u, 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 from numpy.typing import NDArray
@@ -130,6 +131,23 @@ def render_gripper_depth(
     out = np.where(np.isfinite(t_best), t_best, 0.0).astype(np.float32)
     full[v0:v1, u0:u1] = out.reshape(v1 - v0, u1 - u0)
     return full
+
+
+def gripper_depths(
+    K: F64,
+    X_CW: F64,
+    X_WG: Sequence[F64],
+    openings_m: Sequence[float | None],
+    image_size: tuple[int, int],
+    geometry: GripperGeometry = WSG50,
+) -> list[Callable[[], NDArray[np.float32]]]:
+    """Per frame, a function rendering the gripper's depth image at its kinematic pose ``X_WG[i]``
+    (:func:`render_gripper_depth`, camera at ``X_CW``), evaluated only when called (a backend
+    uses a subset of the frames): ``FusionInput.gripper_depths``."""
+    return [
+        partial(render_gripper_depth, K, X_CW @ X, image_size, geometry, w)
+        for X, w in zip(X_WG, openings_m, strict=True)
+    ]
 
 
 def _image_bbox(

@@ -43,6 +43,10 @@ class FusionInput:
     free_rays_O: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
     """``(points, origins)`` (N, 3) in O of rays seen free up to a surface point before the scan
     (the object on the stage, seen from above where the palm later covers it), or None."""
+    gripper_depths: list[Callable[[], NDArray[np.float32]]] = field(default_factory=list)
+    """Per frame, a function returning the gripper's depth image rendered at its kinematic pose
+    (HxW float32, m along the camera z, 0 = no gripper; :func:`recon.segmentation.render_gripper_depth`),
+    or an empty list when unknown. A visible gripper pixel's ray is free of object up to there."""
 
 
 @dataclass

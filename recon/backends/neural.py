@@ -15,7 +15,9 @@ scene. The recipe, each part a switch of :class:`NeuralConfig`:
    isolates the background pixels).
 3. ``exclude_gripper``: gripper-mask pixels (grown by ``gripper_dilate_px``) leave the
    loss; they take precedence over the object mask. Off, with 2., they train as
-   transparent and cut holes where the fingers hide the object.
+   transparent and cut holes where the fingers hide the object. With ``gripper_free_space``
+   (opt-in) only the part of a gripper pixel's ray behind the gripper's surface (rendered from
+   kinematics) leaves it: the part in front trains as transparent, as 2. trains background.
 4. ``depth_weight`` > 0: an L1 loss between the rendered and the measured depth on
    object pixels.
 
@@ -116,6 +118,19 @@ class NeuralConfig:
     """Leave gripper-mask pixels out of the loss (gripper masks take precedence)."""
     gripper_dilate_px: int = 3
     """With ``exclude_gripper``: grow the gripper masks by this many pixels first."""
+    gripper_free_space: bool = False
+    """With ``exclude_gripper``: a pixel of the (ungrown) gripper mask trains as transparent along
+    its ray up to ``gripper_free_margin_m`` before the gripper's surface rendered from kinematics
+    (``FusionInput.gripper_depths``), and leaves the loss only behind it: the camera sees the
+    gripper there, so no object is in front of it. Off (the default, or without the rendered
+    depths): the whole ray leaves the loss, as the thesis excludes gripper pixels, and the free
+    space only gripper rays cross keeps the starting fog (``init_density``). Opt-in: on the
+    ablation's (iii) it did not remove holes (session 11, docs/neural.md: soup can 0.131 -> 0.127,
+    bowl 0.117 -> 0.139 on the scripted scans; 0.010 either way on the scan loop's)."""
+    gripper_free_margin_m: float = 0.005
+    """The free stretch of a gripper pixel's ray ends this far (m, camera z) before the rendered
+    gripper surface (more than the segmenter's ``gripper_depth_tol_m``: an object pixel up to that
+    close in front of the gripper is labelled gripper)."""
     depth_weight: float = 0.02
     """Weight of the depth L1 loss (measured in final voxels); 0 turns depth supervision off."""
     max_frames: int = 60
@@ -231,7 +246,8 @@ class NeuralBackend:
         corners = np.array(
             [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
         )
-        obj_idx, bg_idx, vis_idx, alpha, gripd = [], [], [], [], []
+        obj_idx, bg_idx, bg_tmax, vis_idx, alpha, gripd = [], [], [], [], [], []
+        free_space = c.exclude_gripper and c.gripper_free_space and bool(inputs.gripper_depths)
         for k, i in enumerate(idx):
             grip = inputs.gripper_masks[i] > 0
             obj = (inputs.object_masks[i] > 0) & ~grip  # gripper masks take precedence
@@ -252,7 +268,14 @@ class NeuralBackend:
             base = k * H * W
             obj_idx.append(base + np.flatnonzero(obj & ~excl))
             if c.alpha_transparent:
-                bg_idx.append(base + np.flatnonzero(rect & ~obj & ~excl))
+                bg = np.flatnonzero(rect & ~obj & ~excl)
+                bg_idx.append(base + bg)
+                bg_tmax.append(np.full(len(bg), np.inf, np.float32))
+                if free_space:
+                    g = np.asarray(inputs.gripper_depths[i](), np.float32)
+                    free = np.flatnonzero(rect & grip & (g > c.gripper_free_margin_m))
+                    bg_idx.append(base + free)
+                    bg_tmax.append(g.reshape(-1)[free] - np.float32(c.gripper_free_margin_m))
             vis_idx.append(base + np.flatnonzero(rect))
             alpha.append(obj)
             gripd.append(grown)
@@ -261,6 +284,8 @@ class NeuralBackend:
             "gripper": np.stack(gripd),
             "obj": np.concatenate(obj_idx),
             "bg": np.concatenate(bg_idx) if bg_idx else np.zeros(0, np.int64),
+            "bg_tmax": np.concatenate(bg_tmax) if bg_tmax else np.zeros(0, np.float32),
+            "gripper_free": int(sum(np.isfinite(t).sum() for t in bg_tmax)),
             "alpha": np.stack(alpha),
         }
 
@@ -297,6 +322,8 @@ class NeuralBackend:
         alpha = torch.as_tensor(pools["alpha"], device=dev).reshape(-1)
         obj_pool = torch.as_tensor(pools["obj"], device=dev)
         bg_pool = torch.as_tensor(pools["bg"], device=dev)
+        bg_tmax = torch.as_tensor(pools["bg_tmax"], device=dev)
+        grip_free = pools["gripper_free"] > 0
         K = torch.as_tensor(inputs.K, dtype=torch.float32, device=dev)
         X_OC = torch.as_tensor(
             np.stack([invert(inputs.X_CO[i]) for i in idx]), dtype=torch.float32, device=dev
@@ -354,13 +381,15 @@ class NeuralBackend:
             for g, base in zip(opt.param_groups, (lr_geom, c.lr_colour), strict=True):
                 g["lr"] = base * decay
             pick = obj_pool[torch.randint(len(obj_pool), (n_obj,), device=dev, generator=gen)]
+            t_max = None
             if n_obj < B:
-                pick = torch.cat(
-                    [pick, bg_pool[torch.randint(len(bg_pool), (B - n_obj,), device=dev, generator=gen)]]
-                )
+                bg_pick = torch.randint(len(bg_pool), (B - n_obj,), device=dev, generator=gen)
+                pick = torch.cat([pick, bg_pool[bg_pick]])
+                if grip_free:  # gripper pixels' rays end before the gripper
+                    t_max = torch.cat([torch.full((n_obj,), torch.inf, device=dev), bg_tmax[bg_pick]])
             f, pix = pick // (H * W), pick % (H * W)
             rays = pixel_rays(K, X_OC, f, pix % W, pix // W)
-            r = render(field, rays, c.step_ratio * field.spacing, occ, generator=gen)
+            r = render(field, rays, c.step_ratio * field.spacing, occ, generator=gen, t_max=t_max)
             samples += r.samples
             a = alpha[pick].float()[:, None]
             bg = torch.rand(3, device=dev, generator=gen)
@@ -408,10 +437,12 @@ class NeuralBackend:
             "final_loss": float(np.mean(losses[-50:])) if losses else None,
             "device": device,
             "object_pixels": len(pools["obj"]),
-            "background_pixels": len(pools["bg"]),
+            "background_pixels": len(pools["bg"]) - pools["gripper_free"],
+            "gripper_free_pixels": pools["gripper_free"],
             "recipe": {
                 "alpha_transparent": c.alpha_transparent,
                 "exclude_gripper": c.exclude_gripper,
+                "gripper_free_space": grip_free,
                 "depth_weight": c.depth_weight,
             },
             "surface": c.surface,

@@ -94,10 +94,14 @@ def render(
     min_transmittance: float = 1e-3,
     min_weight: float = 1e-4,
     generator: torch.Generator | None = None,
+    t_max: torch.Tensor | None = None,
 ) -> Rendered:
     """Volume-render ``rays`` through ``field`` (see the module docstring); the jitter draws
-    from ``generator`` (a seeded one makes training repeatable)."""
+    from ``generator`` (a seeded one makes training repeatable). ``t_max`` (B,): each ray ends
+    there (camera z, m) when it is before the box exit (``inf``: the box exit)."""
     t_near, t_far = ray_box(rays, field.lo, field.hi)
+    if t_max is not None:
+        t_far = torch.minimum(t_far, t_max)
     norm = rays.direction.norm(dim=-1)
     dt = step_m / norm  # step in t (camera z) that is step_m long along the ray
     length = (t_far - t_near).clamp(min=0)

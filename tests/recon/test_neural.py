@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +40,7 @@ def sphere_scene(n_views: int = 36, size: int = 128, f: float = 300.0, dist: flo
     K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
     vv, uu = np.mgrid[0:size, 0:size]
     d_C = np.stack([(uu - K[0, 2]) / f, (vv - K[1, 2]) / f, np.ones((size, size))], -1).reshape(-1, 3)
-    rgbs, depths, objs, grips, X_CO = [], [], [], [], []
+    rgbs, depths, objs, grips, X_CO, grip_depths = [], [], [], [], [], []
     elev = np.radians(np.resize([-35.0, -10.0, 15.0, 40.0, 65.0, 5.0], n_views))
     for phi, el in zip(np.linspace(0, 2 * np.pi, n_views, endpoint=False), elev, strict=True):
         X_OC = look_at(dist * np.array([np.cos(el) * np.cos(phi), np.cos(el) * np.sin(phi), np.sin(el)]))
@@ -61,11 +62,22 @@ def sphere_scene(n_views: int = 36, size: int = 128, f: float = 300.0, dist: flo
         objs.append((on_s * 255).astype(np.uint8).reshape(size, size))
         grips.append((on_g * 255).astype(np.uint8).reshape(size, size))
         X_CO.append(np.linalg.inv(X_OC))
+        # the fingers' depth as the pipeline renders it from kinematics (camera z, 0 = none)
+        grip_depths.append(np.where(np.isfinite(tg), tg, 0.0).astype(np.float32).reshape(size, size))
 
     def inside(p: np.ndarray) -> np.ndarray:
         return np.any([((p >= lo) & (p <= hi)).all(-1) for lo, hi in FINGERS], axis=0)
 
-    return FusionInput(K, rgbs, depths, objs, grips, X_CO, [inside] * n_views)
+    return FusionInput(
+        K,
+        rgbs,
+        depths,
+        objs,
+        grips,
+        X_CO,
+        [inside] * n_views,
+        gripper_depths=[partial(np.asarray, g) for g in grip_depths],
+    )
 
 
 def test_neural_config_from_a_mapping_names_unknown_settings() -> None:

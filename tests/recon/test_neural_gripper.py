@@ -1,0 +1,86 @@
+"""The neural backend's gripper pixels: which part of their rays trains (``gripper_free_space``),
+and rays that end before the box exit (``render(..., t_max=...)``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from recon.backends import FusionInput  # noqa: E402
+from recon.backends.neural import NeuralBackend, NeuralConfig, training_frames  # noqa: E402
+from recon.backends.neural_render import Rays, render  # noqa: E402
+from recon.backends.neural_visibility import object_box  # noqa: E402
+from tests.recon.test_neural import sphere_scene  # noqa: E402
+from tests.recon.test_neural_fusion import WALL_X, slab_field  # noqa: E402
+
+
+def _pools(scene: FusionInput, **switches: object) -> tuple[dict[str, np.ndarray], list[int], NeuralConfig]:
+    c = NeuralConfig(gripper_dilate_px=1, **switches)  # type: ignore[arg-type]
+    idx = training_frames(len(scene.depth_m), c.max_frames)
+    lo, hi = object_box(scene, idx, c.margin_m, c.margin_fraction)
+    return NeuralBackend(c)._pools(scene, idx, lo, hi), idx, c
+
+
+def test_gripper_pixels_train_as_free_space_up_to_the_rendered_gripper() -> None:
+    scene = sphere_scene(n_views=6)
+    pools, idx, c = _pools(scene, gripper_free_space=True)
+    H, W = scene.depth_m[0].shape
+    finite = np.isfinite(pools["bg_tmax"])
+    free = pools["bg"][finite]
+    assert len(free) == pools["gripper_free"] > 0
+    frame, pix = free // (H * W), free % (H * W)
+    grip = np.stack([scene.gripper_masks[i] > 0 for i in idx]).reshape(len(idx), -1)
+    g = np.stack([scene.gripper_depths[i]() for i in idx]).reshape(len(idx), -1)
+    # every visible gripper pixel whose ray crosses the box, and nothing else
+    want = np.intersect1d(np.flatnonzero(grip.reshape(-1)), pools["vis"])
+    np.testing.assert_array_equal(np.sort(free), want)
+    # its ray ends the margin before the fingers' rendered surface (camera z)
+    np.testing.assert_allclose(pools["bg_tmax"][finite], g[frame, pix] - c.gripper_free_margin_m, atol=1e-6)
+    assert not np.isin(free, pools["obj"]).any()
+    # the other transparent pixels run to the box exit and stay off the grown gripper mask
+    rest = pools["bg"][~finite]
+    assert not pools["gripper"].reshape(-1)[rest].any()
+
+
+@pytest.mark.parametrize(
+    "switches",
+    [
+        {"gripper_free_space": False},
+        {"alpha_transparent": False},
+        {"depth_weight": 0.0, "exclude_gripper": False},
+    ],
+    ids=["whole_ray_excluded", "no_transparent_pixels", "gripper_trains_as_background"],
+)
+def test_without_gripper_free_space_no_ray_is_cut_short(switches: dict[str, object]) -> None:
+    scene = sphere_scene(n_views=6)
+    pools, idx, _ = _pools(scene, **switches)
+    assert pools["gripper_free"] == 0 and np.isinf(pools["bg_tmax"]).all()
+    grip = np.flatnonzero(np.stack([scene.gripper_masks[i] > 0 for i in idx]).reshape(-1))
+    in_bg = np.isin(grip, pools["bg"])
+    if switches.get("exclude_gripper") is False:  # variant (ii): the whole ray trains as transparent
+        assert in_bg[np.isin(grip, pools["vis"])].all()
+    else:
+        assert not in_bg.any()
+
+
+def test_without_rendered_gripper_depths_the_whole_ray_is_excluded() -> None:
+    scene = sphere_scene(n_views=6)
+    scene.gripper_depths = []
+    pools, _, _ = _pools(scene, gripper_free_space=True)
+    assert pools["gripper_free"] == 0 and np.isinf(pools["bg_tmax"]).all()
+
+
+def test_a_ray_cut_short_before_the_wall_sees_through() -> None:
+    f = slab_field()
+    origin = torch.tensor([[-0.3, 0.0, 0.0]] * 3)
+    direction = torch.tensor([[1.0, 0.0, 0.0]] * 3)
+    wall_t = 0.3 + WALL_X  # t along +x where the dense half starts
+    t_max = torch.tensor([wall_t - 0.005, wall_t + 0.005, torch.inf])
+    r = render(f, Rays(origin, direction), 0.0005, jitter=False, t_max=t_max)
+    assert r.opacity[0] < 0.01 and r.opacity[1] > 0.99 and r.opacity[2] > 0.99
+    np.testing.assert_allclose(r.t_far.numpy(), [wall_t - 0.005, wall_t + 0.005, 0.35], atol=1e-6)
+    # the full ray is the ray without t_max
+    full = render(f, Rays(origin, direction), 0.0005, jitter=False)
+    np.testing.assert_allclose(r.opacity[2].item(), full.opacity[2].item(), atol=1e-7)
