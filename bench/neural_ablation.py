@@ -31,8 +31,12 @@ behind the gripper (:func:`gripper_hidden`). The TSDF row gives the same scores 
 ``--masks truth`` trains the variants on the simulator's true masks instead of the pipeline's
 (which leave a few % of each frame's object pixels out, and (ii)-(iv) train those as transparent).
 ``--png`` writes renders of the four trained fields side by side (two training views).
-``--variants`` trains only the named ones; ``--init-density`` sets the fog every variant's grid
-starts from (default: the backend's), the prior of the space no ray trains (docs/neural.md).
+``--variants`` trains only the named ones (also :data:`EXTRA_VARIANTS`' ``iii_free_space``);
+``--init-density`` sets the fog every variant's grid starts from (default: the backend's), the prior
+of the space no ray trains (docs/neural.md). ``--capture loop`` scans with the scan loop (two
+display grasps and regrasps, :func:`bench.recon.capture_by_loop`) instead of the scripted single
+grasp. Per variant also the held-out object pixels' rendered opacity, holes and PSNR
+(:func:`rendered_object`); the raw surfaces are kept under ``--work`` (``surfaces_LABEL/``).
 """
 
 from __future__ import annotations
