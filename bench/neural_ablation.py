@@ -284,9 +284,10 @@ def rendered_object(
     mask shrunk by ``object_px``, off its gripper mask grown by ``gripper_px`` (the same pixels for
     every variant). ``object_opacity``: their mean rendered opacity; ``object_hole_px_rate``: the
     share rendered less than half opaque (a hole in the rendering, also where the extracted surface
-    closes it); ``object_psnr``: the PSNR (dB) of the rendered colour against the frame's. What
-    (ii)'s transparent gripper rays do to the surface the fingers hide in some views shows here as
-    a speckled, part-transparent texture even where ``hole_rate`` (5 mm) sees no hole."""
+    closes it); ``object_psnr``: the PSNR (dB) of the rendered colour against the frame's. Aimed at
+    what (ii)'s transparent gripper rays do to surface the fingers hide in other frames (a speckled,
+    part-transparent texture) where ``hole_rate`` (5 mm) sees no hole; on the scan loop's soup can
+    (session 11) it is small: opacity 0.997 against (iii)'s 0.999, PSNR 23.2 against 23.7 dB."""
     frames = _held_out(backend, inputs, views)
     if not frames:
         return {

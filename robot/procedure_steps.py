@@ -488,7 +488,7 @@ class Steps:
         missed IK by 1.4 mm on the soup can's stage place) by half and a quarter of that."""
         X = self.planner.fk(self.cell.joint_positions())
         allowed = [*self._object_pairs(), *self._finger_support_pairs()]
-        last: PlanningError | None = None
+        errors: list[PlanningError] = []
         for fraction in (1.0, 0.5, 0.25):
             back = _backed_off(X, fraction * self.config.approach_m)
             for check in (True, False):
@@ -498,9 +498,8 @@ class Steps:
                         return self.planner.line(q, back, allowed=allowed)
                     return self.planner.line(q, back, check_collisions=False)
                 except PlanningError as exc:
-                    last = exc
-        assert last is not None
-        raise last
+                    errors.append(exc)
+        raise errors[-1]
 
     def _finger_support_pairs(self) -> list[Pair]:
         """Fingers against the supports: allowed where a grasp or a place ends close to them."""
