@@ -483,15 +483,18 @@ class Steps:
         self._run(self._retreat())
 
     def _retreat(self) -> JointTrajectory:
-        """The open gripper's way back from a place: along -x of G by ``approach_m``, out the way it
-        came in even if a finger grazes; near the edge of the arm's reach (the line's last waypoint
-        missed IK by 1.4 mm on the soup can's stage place) by half and a quarter of that."""
+        """The open gripper's way back from a place: along -x of G by ``approach_m``, or, near the
+        edge of the arm's reach (the line's last waypoint missed IK by 1.4 mm on the soup can's
+        stage place), half or a quarter of that; collision-checked (contact with the object and of
+        the fingers with the supports allowed) before any unchecked line (out the way it came in):
+        an unchecked full line that ran the arm through a self-collision knocked the cracker box
+        0.39 m off the stage."""
         X = self.planner.fk(self.cell.joint_positions())
         allowed = [*self._object_pairs(), *self._finger_support_pairs()]
         errors: list[PlanningError] = []
-        for fraction in (1.0, 0.5, 0.25):
-            back = _backed_off(X, fraction * self.config.approach_m)
-            for check in (True, False):
+        for check in (True, False):
+            for fraction in (1.0, 0.5, 0.25):
+                back = _backed_off(X, fraction * self.config.approach_m)
                 try:
                     q = self.cell.joint_positions()
                     if check:

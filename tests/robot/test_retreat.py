@@ -54,12 +54,19 @@ def test_the_full_back_off_when_it_is_reachable() -> None:
 def test_a_shorter_back_off_near_the_edge_of_reach() -> None:
     steps, planner = _steps(reach_m=0.06)
     assert steps._retreat() == "line 0.050"
-    # the full back-off with and without collision checks first, then half of it
-    assert planner.calls == [(0.1, True), (0.1, False), (0.05, True)]
+    # half the back-off, collision-checked, before any line without the checks
+    assert planner.calls == [(0.1, True), (0.05, True)]
 
 
 def test_no_reachable_back_off_raises_the_last_planning_error() -> None:
     steps, planner = _steps(reach_m=0.01)
     with pytest.raises(PlanningError, match=r"0\.025 m"):
         steps._retreat()
-    assert [c[0] for c in planner.calls] == [0.1, 0.1, 0.05, 0.05, 0.025, 0.025]
+    assert planner.calls == [
+        (0.1, True),
+        (0.05, True),
+        (0.025, True),
+        (0.1, False),
+        (0.05, False),
+        (0.025, False),
+    ]
