@@ -228,7 +228,7 @@ def _render_pixels(
     transparent)."""
     import torch
 
-    from recon.backends.neural_render import pixel_rays, ray_box, render
+    from recon.backends.neural_render import Rays, pixel_rays, ray_box, render
 
     field, c = backend.field, backend.config
     dev = field.lo.device
@@ -238,14 +238,15 @@ def _render_pixels(
     u = torch.as_tensor(pixels[:, 1], device=dev)
     op, rgb, crosses = np.zeros(len(pixels)), np.zeros((len(pixels), 3)), np.zeros(len(pixels), bool)
     with torch.no_grad():
-        t_near, t_far = ray_box(pixel_rays(K, X, torch.zeros_like(u), u, v), field.lo, field.hi)
+        rays = pixel_rays(K, X, torch.zeros_like(u), u, v)
+        t_near, t_far = ray_box(rays, field.lo, field.hi)
         hit = torch.nonzero(t_near < t_far).squeeze(1)
         crosses[hit.cpu().numpy()] = True
         for s0 in range(0, len(hit), 16384):
             sl = hit[s0 : s0 + 16384]
             r = render(
                 field,
-                pixel_rays(K, X, torch.zeros_like(u[sl]), u[sl], v[sl]),
+                Rays(rays.origin[sl], rays.direction[sl]),
                 c.step_ratio * field.spacing,
                 None,
                 jitter=False,
@@ -400,10 +401,9 @@ def run_object(
     print(rows[-1], flush=True)
     trained: dict[str, NeuralBackend] = {}
     surfaces = [cfg.surface] + [h for h in SURFACES if h != cfg.surface] if both_surfaces else [cfg.surface]
-    chosen = {**VARIANTS, **{k: v for k, v in EXTRA_VARIANTS.items() if variants and k in variants}}
+    known = {**VARIANTS, **EXTRA_VARIANTS}
+    chosen = VARIANTS if variants is None else {k: v for k, v in known.items() if k in variants}
     for name, switches in chosen.items():
-        if variants is not None and name not in variants:
-            continue
         vc = NeuralConfig(**{**asdict(cfg), **switches})
         b = NeuralBackend(vc)
         t0 = time.perf_counter()
