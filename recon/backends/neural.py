@@ -14,8 +14,8 @@ scene. The recipe, each part a switch of :class:`NeuralConfig`:
    Off, only object pixels train (over the same random background, so the comparison
    isolates the background pixels).
 3. ``exclude_gripper``: gripper-mask pixels (grown by ``gripper_dilate_px``) leave the
-   loss; they take precedence over the object mask. Off, with 2., they train as
-   transparent and cut holes where the fingers hide the object. With ``gripper_free_space``
+   loss and the surface extraction; they take precedence over the object mask. Off, with 2.,
+   they train as transparent and cut holes where the fingers hide the object. With ``gripper_free_space``
    (opt-in) only the part of a gripper pixel's ray behind the gripper's surface (rendered from
    kinematics) leaves it: the part in front trains as transparent, as 2. trains background.
 4. ``depth_weight`` > 0: an L1 loss between the rendered and the measured depth on
@@ -115,7 +115,11 @@ class NeuralConfig:
     alpha_transparent: bool = True
     """Train non-object pixels as transparent against a random background (eq. 5.4, 5.5)."""
     exclude_gripper: bool = True
-    """Leave gripper-mask pixels out of the loss (gripper masks take precedence)."""
+    """Leave gripper-mask pixels out of the loss (gripper masks take precedence), and out of the
+    surface extraction: the rendered frames' fusion skips them and their unseen-space rays end at
+    the measured depth. Off, no gripper mask is used after training either (a scan without gripper
+    masks, or variants (i)-(ii) of the ablation): what the field renders through the fingers is
+    fused as it renders elsewhere, so a surface that transparent gripper rays cut shows as a hole."""
     gripper_dilate_px: int = 3
     """With ``exclude_gripper``: grow the gripper masks by this many pixels first."""
     gripper_free_space: bool = False
@@ -278,7 +282,7 @@ class NeuralBackend:
                     bg_tmax.append(g.reshape(-1)[free] - np.float32(c.gripper_free_margin_m))
             vis_idx.append(base + np.flatnonzero(rect))
             alpha.append(obj)
-            gripd.append(grown)
+            gripd.append(excl)
         return {
             "vis": np.concatenate(vis_idx),
             "gripper": np.stack(gripd),

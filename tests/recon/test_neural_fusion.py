@@ -72,6 +72,34 @@ def test_rendered_frames_are_the_sphere_where_the_field_is_opaque() -> None:
         np.testing.assert_allclose(out.X_CO[k], scene.X_CO[i])
 
 
+def test_without_gripper_exclusion_the_fingers_pixels_are_fused_as_rendered() -> None:
+    """``exclude_gripper`` off (ablation variants (i)-(ii)): no gripper mask is used after training,
+    so the rendered frames carry none and the sphere the field renders behind the fingers is
+    object there (a cut the gripper rays left would be fused as a hole)."""
+    from recon.backends.neural import NeuralBackend, NeuralConfig
+
+    scene = sphere_scene(n_views=6, size=64, f=150.0)
+    f = GridField(np.full(3, -0.06), np.full(3, 0.06), (49, 49, 49), unit_m=0.0025)
+    inside = f.grid_points().norm(dim=-1) < 0.04
+    f.density_raw.data = torch.where(inside, inverse_softplus(50.0), -10.0)[None, None].float()
+    idx = list(range(6))
+    lo, hi = f.lo.numpy().astype(float), f.hi.numpy().astype(float)
+    outs = {}
+    for exclude in (True, False):
+        pools = NeuralBackend(NeuralConfig(gripper_dilate_px=0, exclude_gripper=exclude))._pools(scene, idx, lo, hi)
+        outs[exclude] = rendered_frames(f, scene, idx, pools, step_m=0.0005, max_frames=3, stride=2)
+    behind = 0
+    for k, i in enumerate([0, 2, 5]):
+        grip = (scene.gripper_masks[i] > 0)[::2, ::2]
+        assert not (outs[False].gripper_masks[k] > 0).any()
+        np.testing.assert_array_equal(outs[True].gripper_masks[k] > 0, grip)
+        with_, without = outs[True].object_masks[k] > 0, outs[False].object_masks[k] > 0
+        assert not (with_ & grip).any()
+        np.testing.assert_array_equal(without & ~grip, with_)  # the same off the fingers
+        behind += int((without & grip).sum())
+    assert behind > 0  # the sphere behind the fingers is fused as object
+
+
 def test_a_field_that_renders_nothing_is_refused_by_name() -> None:
     from recon.backends.neural import NeuralBackend, NeuralConfig
 
