@@ -73,6 +73,10 @@ class GridField(torch.nn.Module):
             raw = self._ellipsoid_sdf(shape).to(device)[None, None]
         self.density_raw = torch.nn.Parameter(raw)
         self.colour_raw = torch.nn.Parameter(torch.zeros((1, 3, *shape), dtype=torch.float32, device=device))
+        self.carved: torch.Tensor | None = None
+        """(Nx, Ny, Nz) bool: the grid points :meth:`carve` last emptied (known free space, the
+        gripper's own volume), or None. :meth:`regularisers` leaves out every difference that
+        touches one."""
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -133,7 +137,9 @@ class GridField(torch.nn.Module):
 
     @torch.no_grad()
     def carve(self, mask: torch.Tensor) -> None:
-        """Empty the grid points of the boolean (Nx, Ny, Nz) ``mask`` (known free space)."""
+        """Empty the grid points of the boolean (Nx, Ny, Nz) ``mask`` (known free space); the
+        smoothness terms of :meth:`regularisers` then skip them (see there)."""
+        self.carved = mask
         raw = self.density_raw[0, 0]
         if self.sdf_beta is None:
             raw[mask] = -10.0
@@ -150,7 +156,14 @@ class GridField(torch.nn.Module):
         final voxel), which keeps ``s`` a distance (a total variation would flatten it into a fog).
         The box (a contiguous crop, its sides in the grid's proportions, at a random place) is an
         unbiased sample of the grid's terms like random points, but its gradient is a slice, not
-        a scatter into the whole grid, so it costs a fraction of a step."""
+        a scatter into the whole grid, so it costs a fraction of a step.
+
+        A difference between a grid point :meth:`carve` emptied and its neighbour is left out (the
+        mean still over all differences): the carved space is known empty, which says nothing of
+        the space beside it, and an object touching the gripper is dense right up to its face.
+        Smoothed across that face, the emptied volume drained the density of everything next to it
+        that no ray holds (on the scripted soup can without depth: the patches under the fingers,
+        6-8 mm deep)."""
         sx, sy, sz = self.shape
         cells = (sx - 1) * (sy - 1) * (sz - 1)
         f = 1.0 if n <= 0 or n >= cells else (n / cells) ** (1.0 / 3.0)
@@ -173,13 +186,28 @@ class GridField(torch.nn.Module):
                 g[..., :-1, :-1, 1:] - base,
             ]
 
-        colour = torch.stack([(g**2).mean() for g in diffs(c)]).sum()
+        keep: list[torch.Tensor] | None = None
+        if self.carved is not None and self.carved.shape == self.shape:
+            free = (~self.carved[box]).to(d.dtype)
+            base = free[:-1, :-1, :-1]
+            keep = [base * free[1:, :-1, :-1], base * free[:-1, 1:, :-1], base * free[:-1, :-1, 1:]]
+
+        def tv(g: list[torch.Tensor]) -> torch.Tensor:
+            """Sum over the axes of the mean squared difference, the kept ones only."""
+            if keep is None:
+                return torch.stack([(x**2).mean() for x in g]).sum()
+            return torch.stack([(x**2 * k).mean() for x, k in zip(g, keep, strict=True)]).sum()
+
+        colour = tv(diffs(c))
         dd = diffs(d)
         if self.sdf_beta is None:
-            return torch.stack([(g**2).mean() for g in dd]).sum(), colour
+            return tv(dd), colour
         step = self.spacing / self.unit_m  # grid spacing in final voxels
         grad = torch.stack(dd, -1) / step
-        return ((grad.norm(dim=-1) - 1.0) ** 2).mean(), colour
+        eik = (grad.norm(dim=-1) - 1.0) ** 2
+        if keep is not None:
+            eik = eik * keep[0] * keep[1] * keep[2]
+        return eik.mean(), colour
 
     @torch.no_grad()
     def upsample(self, shape: tuple[int, int, int]) -> None:

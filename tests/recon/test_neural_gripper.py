@@ -84,3 +84,30 @@ def test_a_ray_cut_short_before_the_wall_sees_through() -> None:
     # the full ray is the ray without t_max
     full = render(f, Rays(origin, direction), 0.0005, jitter=False)
     np.testing.assert_allclose(r.opacity[2].item(), full.opacity[2].item(), atol=1e-7)
+
+
+@pytest.mark.parametrize("sdf_beta", [None, 1.0], ids=["density", "sdf"])
+def test_smoothing_does_not_reach_across_the_carved_gripper_volume(sdf_beta: float | None) -> None:
+    """The gripper's own volume is carved (known empty) every step; the smoothness terms leave out
+    every difference that touches it, so it does not drain the density next to it (what no ray
+    holds there, the patch under a finger, keeps its value)."""
+    from recon.backends.neural_field import GridField
+
+    f = GridField(np.zeros(3), np.full(3, 0.009), (10, 10, 10), unit_m=0.001, init_density=0.5, sdf_beta=sdf_beta)
+    if sdf_beta is not None:  # a plane s = x - 5 voxels: a distance, so the eikonal term is 0
+        f.density_raw.data = (torch.arange(10.0)[:, None, None].expand(10, 10, 10) - 5.0)[None, None].clone()
+    finger = torch.zeros(10, 10, 10, dtype=torch.bool)
+    finger[7:] = True  # a slab of the grid the gripper occupies
+    f.carve(finger)
+    dens, col = f.regularisers(0)
+    (dens + col).backward()
+    assert f.density_raw.grad is not None
+    # nothing outside the slab is pulled towards its emptied value
+    assert float(f.density_raw.grad[0, 0][:7].abs().max()) < 1e-9
+    assert dens.item() < 1e-9
+    # without the record of what was carved, the same grid is smoothed across the slab's face
+    f.density_raw.grad = None
+    f.carved = None
+    dens, _ = f.regularisers(0)
+    dens.backward()
+    assert float(f.density_raw.grad[0, 0][6].abs().max()) > 1e-3
