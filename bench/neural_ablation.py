@@ -36,7 +36,11 @@ behind the gripper (:func:`gripper_hidden`). The TSDF row gives the same scores 
 of the space no ray trains (docs/neural.md). ``--capture loop`` scans with the scan loop (two
 display grasps and regrasps, :func:`bench.recon.capture_by_loop`) instead of the scripted single
 grasp. Per variant also the held-out object pixels' rendered opacity, holes and PSNR
-(:func:`rendered_object`); the raw surfaces are kept under ``--work`` (``surfaces_LABEL/``).
+(:func:`rendered_object`), and the thesis' own picture of what (iii) fixes (its figure 5.1, (h)
+against (i)) as a number: the opacity the field renders where the gripper hides the object in
+training frames, and the share of those pixels rendered less than half opaque
+(``hidden_opacity``, ``hidden_hole_px_rate``, :func:`rendered_hidden`); the raw surfaces are kept
+under ``--work`` (``surfaces_LABEL/``).
 """
 
 from __future__ import annotations
@@ -312,6 +316,49 @@ def rendered_object(
     }
 
 
+def hidden_pixels(inputs: FusionInput, f: int, points_O: np.ndarray, rim_px: int = 2) -> np.ndarray:
+    """(H, W) bool: frame ``f``'s pixels where the gripper hides the object: inside the object's
+    whole silhouette (``points_O``, dense samples of the placed reference surface in O, projected
+    and closed over the gaps between them, its rim of ``rim_px`` left out), in the gripper mask and
+    off the object mask (grown over each other's edges by one pixel)."""
+    H, W = inputs.depth_m[f].shape
+    pc = transform_points(inputs.X_CO[f], points_O)
+    pc = pc[pc[:, 2] > 1e-3]
+    u = np.round(pc[:, 0] / pc[:, 2] * inputs.K[0, 0] + inputs.K[0, 2]).astype(int)
+    v = np.round(pc[:, 1] / pc[:, 2] * inputs.K[1, 1] + inputs.K[1, 2]).astype(int)
+    ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    whole = np.zeros((H, W), bool)
+    whole[v[ok], u[ok]] = True
+    whole = ndimage.binary_erosion(ndimage.binary_closing(whole, iterations=2), iterations=rim_px)
+    hidden = whole & (inputs.gripper_masks[f] > 0) & ~(inputs.object_masks[f] > 0)
+    return ndimage.binary_erosion(hidden, iterations=1)
+
+
+def rendered_hidden(
+    backend: NeuralBackend, inputs: FusionInput, points_O: np.ndarray, views: int = 8
+) -> dict[str, float]:
+    """How the trained field renders the object where the gripper hides it (the thesis' figure 5.1
+    (h) against (i)): over :func:`hidden_pixels` of ``views`` training frames (evenly spaced), the
+    mean rendered opacity (``hidden_opacity``; the gripper's own volume is held empty, so the ray
+    passes the fingers) and the share rendered less than half opaque (``hidden_hole_px_rate``, a
+    hole in the picture: (ii) trains these very pixels as transparent, (iii) leaves them out).
+    ``points_O``: the reference surface placed in O (the same placement for every variant)."""
+    train = training_frames(len(inputs.X_CO), backend.config.max_frames)
+    ops = []
+    for f in train[:: max(len(train) // views, 1)][:views]:
+        px = np.argwhere(hidden_pixels(inputs, f, points_O))
+        if len(px):
+            ops.append(_render_pixels(backend, inputs, f, px)[0])
+    if not ops:
+        return {"hidden_opacity": float("nan"), "hidden_hole_px_rate": float("nan"), "hidden_px": 0}
+    op = np.concatenate(ops)
+    return {
+        "hidden_opacity": float(op.mean()),
+        "hidden_hole_px_rate": float((op < 0.5).mean()),
+        "hidden_px": len(op),
+    }
+
+
 def renders(
     backends: dict[str, NeuralBackend], inputs: FusionInput, path: Path, views: int = 2, tile: int = 256
 ) -> Path:
@@ -399,6 +446,10 @@ def run_object(
         }
     ]
     print(rows[-1], flush=True)
+    # the reference surface where the tsdf row placed it, for the pixels the gripper hides
+    ref_O = transform_points(
+        np.asarray(rows[0]["X_ref_raw"]), np.asarray(trimesh.sample.sample_surface(ref, 400_000, seed=0)[0])
+    )
     trained: dict[str, NeuralBackend] = {}
     surfaces = [cfg.surface] + [h for h in SURFACES if h != cfg.surface] if both_surfaces else [cfg.surface]
     known = {**VARIANTS, **EXTRA_VARIANTS}
@@ -412,7 +463,11 @@ def run_object(
         )
         print(f"  {name}: reconstruct {time.perf_counter() - t0:.1f} s {res.info}", flush=True)
         trained[name] = b
-        fog = {**rendered_fog(b, inputs), **rendered_object(b, inputs)}
+        fog = {
+            **rendered_fog(b, inputs),
+            **rendered_object(b, inputs),
+            **rendered_hidden(b, inputs, ref_O),
+        }
         for how in surfaces:
             t1 = time.perf_counter()
             surf = res if how == vc.surface else b.surface(inputs, how)

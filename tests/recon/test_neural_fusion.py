@@ -86,7 +86,9 @@ def test_without_gripper_exclusion_the_fingers_pixels_are_fused_as_rendered() ->
     lo, hi = f.lo.numpy().astype(float), f.hi.numpy().astype(float)
     outs = {}
     for exclude in (True, False):
-        pools = NeuralBackend(NeuralConfig(gripper_dilate_px=0, exclude_gripper=exclude))._pools(scene, idx, lo, hi)
+        pools = NeuralBackend(NeuralConfig(gripper_dilate_px=0, exclude_gripper=exclude))._pools(
+            scene, idx, lo, hi
+        )
         outs[exclude] = rendered_frames(f, scene, idx, pools, step_m=0.0005, max_frames=3, stride=2)
     behind = 0
     for k, i in enumerate([0, 2, 5]):

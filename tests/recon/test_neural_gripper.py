@@ -93,7 +93,9 @@ def test_smoothing_does_not_reach_across_the_carved_gripper_volume(sdf_beta: flo
     holds there, the patch under a finger, keeps its value)."""
     from recon.backends.neural_field import GridField
 
-    f = GridField(np.zeros(3), np.full(3, 0.009), (10, 10, 10), unit_m=0.001, init_density=0.5, sdf_beta=sdf_beta)
+    f = GridField(
+        np.zeros(3), np.full(3, 0.009), (10, 10, 10), unit_m=0.001, init_density=0.5, sdf_beta=sdf_beta
+    )
     if sdf_beta is not None:  # a plane s = x - 5 voxels: a distance, so the eikonal term is 0
         f.density_raw.data = (torch.arange(10.0)[:, None, None].expand(10, 10, 10) - 5.0)[None, None].clone()
     finger = torch.zeros(10, 10, 10, dtype=torch.bool)
@@ -111,3 +113,34 @@ def test_smoothing_does_not_reach_across_the_carved_gripper_volume(sdf_beta: flo
     dens, _ = f.regularisers(0)
     dens.backward()
     assert float(f.density_raw.grad[0, 0][6].abs().max()) > 1e-3
+
+
+def test_hidden_pixels_are_the_gripper_pixels_in_front_of_the_object() -> None:
+    """``bench.neural_ablation.hidden_pixels``: the pixels where the fingers hide the sphere (the
+    bench renders the field there, the thesis' figure 5.1 (h) against (i)) are gripper pixels whose
+    ray goes on to meet the sphere, and they cover most of them (only rims are left out)."""
+    from bench.neural_ablation import hidden_pixels
+    from tests.recon.test_neural import R
+
+    scene = sphere_scene(n_views=6, size=96, f=220.0)
+    k = np.arange(200_000) + 0.5  # a Fibonacci sphere: even samples of the surface
+    z = 1 - 2 * k / len(k)
+    phi = np.pi * (1 + 5**0.5) * k
+    pts = R * np.c_[np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z]
+    H, W = scene.depth_m[0].shape
+    vv, uu = np.mgrid[0:H, 0:W]
+    covered, total = 0, 0
+    for f in range(6):
+        X_OC = np.linalg.inv(scene.X_CO[f])
+        d = np.stack(
+            [(uu - scene.K[0, 2]) / scene.K[0, 0], (vv - scene.K[1, 2]) / scene.K[1, 1], np.ones((H, W))], -1
+        )
+        d = d.reshape(-1, 3) @ X_OC[:3, :3].T
+        o = X_OC[:3, 3]
+        meets = ((d @ o) ** 2 - (d * d).sum(-1) * (o @ o - R * R) > 0).reshape(H, W)
+        truth = meets & (scene.gripper_masks[f] > 0)
+        hidden = hidden_pixels(scene, f, pts)
+        assert not (hidden & ~truth).any()
+        assert not (hidden & (scene.object_masks[f] > 0)).any()
+        covered, total = covered + int(hidden.sum()), total + int(truth.sum())
+    assert total > 0 and covered > 0.7 * total, (covered, total)
