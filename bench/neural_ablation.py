@@ -316,21 +316,30 @@ def rendered_object(
     }
 
 
-def hidden_pixels(inputs: FusionInput, f: int, points_O: np.ndarray, rim_px: int = 2) -> np.ndarray:
+def hidden_pixels(
+    inputs: FusionInput, f: int, points_O: np.ndarray, rim_px: int = 2, in_front_m: float = 0.002
+) -> np.ndarray:
     """(H, W) bool: frame ``f``'s pixels where the gripper hides the object: inside the object's
     whole silhouette (``points_O``, dense samples of the placed reference surface in O, projected
-    and closed over the gaps between them, its rim of ``rim_px`` left out), in the gripper mask and
-    off the object mask (grown over each other's edges by one pixel)."""
+    and closed over the gaps between them, its rim of ``rim_px`` left out), in the gripper mask, off
+    the object mask (grown over each other's edges by one pixel), and measured at least
+    ``in_front_m`` in front of the reference's nearest depth there (the gripper is in front: not a
+    pixel where the reference, placed by one registration for the whole scan, misses the frame's
+    object)."""
     H, W = inputs.depth_m[f].shape
     pc = transform_points(inputs.X_CO[f], points_O)
     pc = pc[pc[:, 2] > 1e-3]
     u = np.round(pc[:, 0] / pc[:, 2] * inputs.K[0, 0] + inputs.K[0, 2]).astype(int)
     v = np.round(pc[:, 1] / pc[:, 2] * inputs.K[1, 1] + inputs.K[1, 2]).astype(int)
     ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    whole = np.zeros((H, W), bool)
-    whole[v[ok], u[ok]] = True
+    near = np.full((H, W), np.inf)
+    np.minimum.at(near, (v[ok], u[ok]), pc[ok, 2])
+    whole = np.isfinite(near)
+    near = ndimage.minimum_filter(near, size=5)  # over the gaps between the samples
     whole = ndimage.binary_erosion(ndimage.binary_closing(whole, iterations=2), iterations=rim_px)
+    d = inputs.depth_m[f]
     hidden = whole & (inputs.gripper_masks[f] > 0) & ~(inputs.object_masks[f] > 0)
+    hidden &= (d > 0) & (d < near - in_front_m)
     return ndimage.binary_erosion(hidden, iterations=1)
 
 
