@@ -25,7 +25,7 @@ The field is a free density grid (``sdf_beta`` 0, the default), or with ``sdf_be
 distance grid with VolSDF's Laplace density, which holds a surface from the first step (the
 density grid stays a fog spread over the object's depth without depth supervision). Training: Adam on the
 grids, coarse to fine, the eikonal term on the distance (density mode: total variation on the
-density), rays sampled inside the object's box (from the masked depth points in O) and only in
+density; neither across the gripper's emptied volume), rays sampled inside the object's box (from the masked depth points in O) and only in
 cells the occupancy grid keeps. The surface is the ``s = 0`` surface (density mode: the
 ``mesh_level`` iso-surface of the density; marching cubes, padded with empty space, so it is closed), with the gripper's own
 volume emptied, space no camera ray sees counted as inside (as the TSDF path does) and
