@@ -125,6 +125,21 @@ def fusion_input(ds: ScanDataset, run: Path, masks: str = "pipeline") -> FusionI
     )
 
 
+def _pixels_of(
+    inputs: FusionInput, f: int, points_O: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Where frame ``f`` sees points (N, 3) in O: pixel columns, rows, camera z, and which of them
+    are in front of the camera and inside the image (the others' pixels are meaningless)."""
+    H, W = inputs.depth_m[f].shape
+    K = inputs.K
+    p = transform_points(inputs.X_CO[f], points_O)
+    z = np.where(p[:, 2] > 1e-3, p[:, 2], 1.0)
+    u = np.rint(p[:, 0] / z * K[0, 0] + K[0, 2]).astype(int)
+    v = np.rint(p[:, 1] / z * K[1, 1] + K[1, 2]).astype(int)
+    ok = (p[:, 2] > 1e-3) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    return u, v, p[:, 2], ok
+
+
 def gripper_hidden(
     points_O: np.ndarray, inputs: FusionInput, frames: list[int], margin_m: float = 0.003
 ) -> np.ndarray:
@@ -132,16 +147,11 @@ def gripper_hidden(
     project into its gripper mask, at a depth more than ``margin_m`` beyond the measured one (the
     finger in front). These are the points variant (ii) trains as transparent along the finger's rays."""
     hidden = np.zeros(len(points_O), bool)
-    H, W = inputs.depth_m[0].shape
-    K = inputs.K
     for i in frames:
-        p = transform_points(inputs.X_CO[i], points_O)
-        z = np.where(p[:, 2] > 1e-3, p[:, 2], 1.0)
-        u = np.rint(p[:, 0] / z * K[0, 0] + K[0, 2]).astype(int)
-        v = np.rint(p[:, 1] / z * K[1, 1] + K[1, 2]).astype(int)
-        ok = np.flatnonzero((p[:, 2] > 1e-3) & (u >= 0) & (u < W) & (v >= 0) & (v < H))
+        u, v, z, seen = _pixels_of(inputs, i, points_O)
+        ok = np.flatnonzero(seen)
         d = inputs.depth_m[i][v[ok], u[ok]]
-        hit = (inputs.gripper_masks[i][v[ok], u[ok]] > 0) & (d > 0) & (p[ok, 2] > d + margin_m)
+        hit = (inputs.gripper_masks[i][v[ok], u[ok]] > 0) & (d > 0) & (z[ok] > d + margin_m)
         hidden[ok[hit]] = True
     return hidden
 
@@ -326,14 +336,9 @@ def hidden_pixels(
     ``in_front_m`` in front of the reference's nearest depth there (the gripper is in front: not a
     pixel where the reference, placed by one registration for the whole scan, misses the frame's
     object)."""
-    H, W = inputs.depth_m[f].shape
-    pc = transform_points(inputs.X_CO[f], points_O)
-    pc = pc[pc[:, 2] > 1e-3]
-    u = np.round(pc[:, 0] / pc[:, 2] * inputs.K[0, 0] + inputs.K[0, 2]).astype(int)
-    v = np.round(pc[:, 1] / pc[:, 2] * inputs.K[1, 1] + inputs.K[1, 2]).astype(int)
-    ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    near = np.full((H, W), np.inf)
-    np.minimum.at(near, (v[ok], u[ok]), pc[ok, 2])
+    u, v, z, ok = _pixels_of(inputs, f, points_O)
+    near = np.full(inputs.depth_m[f].shape, np.inf)
+    np.minimum.at(near, (v[ok], u[ok]), z[ok])
     whole = np.isfinite(near)
     near = ndimage.minimum_filter(near, size=5)  # over the gaps between the samples
     whole = ndimage.binary_erosion(ndimage.binary_closing(whole, iterations=2), iterations=rim_px)
