@@ -27,7 +27,10 @@ space, not walls left inside the object, such as the tunnel (ii)'s transparent g
 the mesh level (a fog), ``fog_opacity`` / ``fog_px_rate``: the opacity the field renders on
 held-out frames where they see no object (:func:`rendered_fog`); a hole measure aimed at what (iii)
 adds, ``gripper_hole_rate``: the hole rate over the reference surface some training frame sees
-behind the gripper (:func:`gripper_hidden`). The TSDF row gives the same scores for comparison.
+behind the gripper (:func:`gripper_hidden`), and ``gripper_only_share`` / ``gripper_only_hole_rate``
+/ ``elsewhere_hole_rate``: how much of the reference only the gripper's rays reach, the one part
+where (ii) and (iii) differ without a contest, and the holes there and elsewhere
+(:func:`surface_rates`). The TSDF row gives the same scores for comparison.
 ``--masks truth`` trains the variants on the simulator's true masks instead of the pipeline's
 (which leave a few % of each frame's object pixels out, and (ii)-(iv) train those as transparent).
 ``--png`` writes renders of the four trained fields side by side (two training views).
@@ -140,20 +143,33 @@ def _pixels_of(
     return u, v, p[:, 2], ok
 
 
+def gripper_views(
+    points_O: np.ndarray, inputs: FusionInput, frames: list[int], margin_m: float = 0.003
+) -> tuple[np.ndarray, np.ndarray]:
+    """How ``frames`` see points (N, 3) in O: ``hidden``, some frame sees the point behind the
+    gripper (it projects into the gripper mask at a depth more than ``margin_m`` beyond the measured
+    one: the finger in front; the points variant (ii) trains as transparent along the finger's
+    rays), and ``seen``, some frame sees it as the object (in the object mask, off the gripper mask,
+    within ``margin_m`` of the measured depth: the points an object pixel holds in every variant)."""
+    hidden = np.zeros(len(points_O), bool)
+    seen = np.zeros(len(points_O), bool)
+    for i in frames:
+        u, v, z, inside = _pixels_of(inputs, i, points_O)
+        ok = np.flatnonzero(inside)
+        d = inputs.depth_m[i][v[ok], u[ok]]
+        grip = inputs.gripper_masks[i][v[ok], u[ok]] > 0
+        hidden[ok[grip & (d > 0) & (z[ok] > d + margin_m)]] = True
+        obj = (inputs.object_masks[i][v[ok], u[ok]] > 0) & ~grip
+        seen[ok[obj & (d > 0) & (np.abs(z[ok] - d) <= margin_m)]] = True
+    return hidden, seen
+
+
 def gripper_hidden(
     points_O: np.ndarray, inputs: FusionInput, frames: list[int], margin_m: float = 0.003
 ) -> np.ndarray:
-    """True for points (N, 3) in O that some frame of ``frames`` sees behind the gripper: they
-    project into its gripper mask, at a depth more than ``margin_m`` beyond the measured one (the
-    finger in front). These are the points variant (ii) trains as transparent along the finger's rays."""
-    hidden = np.zeros(len(points_O), bool)
-    for i in frames:
-        u, v, z, seen = _pixels_of(inputs, i, points_O)
-        ok = np.flatnonzero(seen)
-        d = inputs.depth_m[i][v[ok], u[ok]]
-        hit = (inputs.gripper_masks[i][v[ok], u[ok]] > 0) & (d > 0) & (z[ok] > d + margin_m)
-        hidden[ok[hit]] = True
-    return hidden
+    """True for points (N, 3) in O that some frame of ``frames`` sees behind the gripper
+    (:func:`gripper_views`' ``hidden``)."""
+    return gripper_views(points_O, inputs, frames, margin_m)[0]
 
 
 def surface_rates(
@@ -169,7 +185,13 @@ def surface_rates(
     (``floater_out_rate``: the floaters outside the reference, in free space);
     with ``inputs`` and ``frames`` also ``gripper_hole_rate``: the hole rate over the reference
     surface some of those frames see behind the gripper (:func:`gripper_hidden`), and the share
-    of the reference that is (``gripper_hidden_share``)."""
+    of the reference that is (``gripper_hidden_share``); ``gripper_only_share``, the share of the
+    reference that only the gripper's rays reach (hidden behind it in some frame, seen as the object
+    in none, :func:`gripper_views`), and the hole rates over it (``gripper_only_hole_rate``) and over
+    the rest (``elsewhere_hole_rate``). There nothing but the gripper's rays trains the surface: (ii)
+    cuts it, (iii) leaves it to the unseen fill; elsewhere object pixels hold the surface in both
+    variants (against (ii)'s gripper rays where the point is also hidden). So (ii)'s holes there,
+    ``gripper_only_share`` at most, are what (iii) removes without a contest."""
     r = raw.copy()
     r.apply_transform(X_ref_raw)
     pr = trimesh.sample.sample_surface(r, samples, seed=0)[0]
@@ -186,9 +208,13 @@ def surface_rates(
         "hole_rate": float((dg > tol_m).mean()),
     }
     if inputs is not None and frames:
-        hid = gripper_hidden(transform_points(invert(X_ref_raw), pg), inputs, frames)
+        hid, seen = gripper_views(transform_points(invert(X_ref_raw), pg), inputs, frames)
+        only = hid & ~seen
         out["gripper_hidden_share"] = float(hid.mean())
         out["gripper_hole_rate"] = float((dg[hid] > tol_m).mean()) if hid.any() else float("nan")
+        out["gripper_only_share"] = float(only.mean())
+        out["gripper_only_hole_rate"] = float((dg[only] > tol_m).mean()) if only.any() else float("nan")
+        out["elsewhere_hole_rate"] = float((dg[~only] > tol_m).mean()) if (~only).any() else float("nan")
     return out
 
 

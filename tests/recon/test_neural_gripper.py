@@ -144,3 +144,59 @@ def test_hidden_pixels_are_the_gripper_pixels_in_front_of_the_object() -> None:
         assert not (hidden & (scene.object_masks[f] > 0)).any()
         covered, total = covered + int(hidden.sum()), total + int(truth.sum())
     assert total > 0 and covered > 0.7 * total, (covered, total)
+
+
+def test_gripper_only_is_the_surface_no_frame_sees_as_the_object() -> None:
+    """``bench.neural_ablation.gripper_views``: a cap of the sphere that a fake finger 10 mm in front
+    hides in every frame is reached by the gripper's rays only (``hidden`` and not ``seen``); the
+    rest of the sphere, which object pixels show, is not; and once one frame shows the cap as the
+    object, the part of it that frame faces is seen."""
+    from bench.neural_ablation import gripper_views
+    from tests.recon.test_neural import R
+
+    scene = sphere_scene(n_views=6, size=96, f=220.0)
+    k = np.arange(20_000) + 0.5  # a Fibonacci sphere
+    z = 1 - 2 * k / len(k)
+    phi = np.pi * (1 + 5**0.5) * k
+    pts = R * np.c_[np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z]
+    H, W = scene.depth_m[0].shape
+    vv, uu = np.mgrid[0:H, 0:W]
+    cap_z = 0.6 * R
+    truth = [
+        (m.copy(), g.copy(), d.copy())
+        for m, g, d in zip(scene.object_masks, scene.gripper_masks, scene.depth_m, strict=True)
+    ]
+    facing = np.zeros((6, len(pts)))
+    for f in range(6):
+        X_OC = np.linalg.inv(scene.X_CO[f])
+        o = X_OC[:3, 3]
+        d = np.stack(
+            [(uu - scene.K[0, 2]) / scene.K[0, 0], (vv - scene.K[1, 2]) / scene.K[1, 1], np.ones((H, W))], -1
+        )
+        d = d.reshape(-1, 3) @ X_OC[:3, :3].T
+        a, b, c = (d * d).sum(-1), (d * o).sum(-1), o @ o - R * R
+        t = (-b - np.sqrt(np.maximum(b * b - a * c, 0))) / a
+        hit_z = (o[2] + t * d[:, 2]).reshape(H, W)
+        on = scene.object_masks[f] > 0
+        cap = on & (hit_z > cap_z)
+        scene.gripper_masks[f] = np.where(cap, 255, 0).astype(np.uint8)  # the cap only, no fingers
+        scene.object_masks[f] = np.where(on & ~cap, 255, 0).astype(np.uint8)
+        scene.depth_m[f] = np.where(cap, scene.depth_m[f] - 0.01, scene.depth_m[f]).astype(np.float32)
+        view = o - pts
+        facing[f] = (view * pts).sum(1) / (np.linalg.norm(view, axis=1) * R)
+    hidden, seen = gripper_views(pts, scene, list(range(6)))
+    only = hidden & ~seen
+    on_cap = pts[:, 2] > cap_z + 0.002
+    faced = on_cap & (facing.max(0) > 0.3)
+    assert faced.sum() > 500
+    assert only[faced].mean() > 0.9
+    # off the cap, a point some frame faces is seen (one no frame faces can be behind the cap's
+    # pixels, and the scene's two fingers, no longer in the gripper masks, shade |y| > 0.03)
+    rest = (pts[:, 2] < cap_z - 0.002) & (facing.max(0) > 0.3) & (np.abs(pts[:, 1]) < 0.02)
+    assert rest.sum() > 3000 and only[rest].mean() < 0.01
+    # frame 4 (65 degrees up) shows the cap as it is: what it faces is seen, and no longer only
+    scene.object_masks[4], scene.gripper_masks[4], scene.depth_m[4] = truth[4]
+    hidden, seen = gripper_views(pts, scene, list(range(6)))
+    shown = on_cap & (facing[4] > 0.3)
+    assert shown.sum() > 300
+    assert seen[shown].mean() > 0.95 and (hidden & ~seen)[shown].mean() < 0.05
