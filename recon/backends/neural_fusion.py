@@ -13,7 +13,9 @@ shows from the cameras instead:
 2. Those frames are fused by the TSDF backend (:class:`~recon.backends.tsdf.TSDFBackend`, its
    defaults: free-space carving, unseen space inside, snapping onto the rendered points) as it
    fuses a camera's frames, with the frames' gripper masks (grown as for training) left out:
-   the fingers are in front of the object in those pixels whatever the field renders there.
+   the fingers are in front of the object in those pixels whatever the field renders there. Those
+   pixels only carve the free space the camera measured in front of them (:func:`free_depth`),
+   as the TSDF path carves them.
 
 So a floater the field holds off the object shows as surface where the views agree on it, a
 surface cut by transparent rays shows as a hole where a camera looks into the cut, and what no
@@ -98,7 +100,9 @@ def rendered_frames(
     them (see the module docstring), every ``stride``-th pixel along both axes (the intrinsics
     scaled to match), as a :class:`FusionInput`: rendered depth, object masks where the field is
     opaque, the grown gripper masks of ``pools["gripper"]`` (one per frame of ``idx``), the
-    frames' colour and poses."""
+    frames' colour and poses. In the grown gripper masks the depth is not the field's but the free
+    space the camera measured there (:func:`free_depth`): the fusion skips those pixels' distances
+    and carves that far only."""
     import torch
 
     from recon.backends.neural_render import pixel_rays
@@ -145,6 +149,9 @@ def rendered_frames(
     Ks = inputs.K.copy()
     Ks[:2] /= stride  # pixel (u', v') of the rendered frame is pixel (stride u', stride v')
     frames = [idx[k] for k in keep]
+    for k, i in enumerate(frames):  # the fingers' pixels: not the field's depth, the free space in front
+        if grip[k].any():
+            depth[k][grip[k]] = free_depth(inputs, i, stride)[grip[k]]
     return FusionInput(
         Ks,
         [np.ascontiguousarray(inputs.rgb[i][::stride, ::stride]) for i in frames],
@@ -154,6 +161,26 @@ def rendered_frames(
         [inputs.X_CO[i] for i in frames],
         [inputs.gripper_volumes_O[i] for i in frames] if inputs.gripper_volumes_O else [],
     )
+
+
+def free_depth(inputs: FusionInput, i: int, stride: int = 1) -> NDArray[np.float32]:
+    """How far (camera z, m; every ``stride``-th pixel) frame ``i``'s camera measured free space:
+    its depth, no farther than the gripper's surface rendered from kinematics
+    (``FusionInput.gripper_depths``, where it has one); 0 (nothing known) where the depth has no
+    return (the kinematic surface cannot stand in there: it does not know whether the object is in
+    front of the gripper, and carving to it cut into the soup can, where 13 % of the gripper pixels
+    have no return).
+
+    :func:`rendered_frames` puts it in the gripper pixels (the grown masks): the field is trained
+    without them (variant (iii)), so what it renders there is untrained fog or see-through, and a
+    fused depth from it either leaves the gap between finger and object unseen (counted inside: a
+    bulge round the fingers) or carves through the surface behind them. The TSDF path carves these
+    pixels the same way, from the same depth."""
+    d = np.asarray(inputs.depth_m[i], np.float32)[::stride, ::stride]
+    if inputs.gripper_depths:
+        g = np.asarray(inputs.gripper_depths[i](), np.float32)[::stride, ::stride]
+        d = np.where(g > 0, np.minimum(d, g), d)
+    return np.where(d > 0, d, np.float32(0.0)).astype(np.float32)
 
 
 def fused_surface(

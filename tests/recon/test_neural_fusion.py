@@ -102,6 +102,53 @@ def test_without_gripper_exclusion_the_fingers_pixels_are_fused_as_rendered() ->
     assert behind > 0  # the sphere behind the fingers is fused as object
 
 
+def test_the_fingers_pixels_carry_the_measured_free_space() -> None:
+    """With gripper exclusion, a rendered frame's gripper pixels (the grown masks) carry the measured
+    depth (the fusion carves the free space in front of them and no further), whatever the field
+    renders there, a fog or nothing; no farther than the gripper from kinematics, and nothing
+    where the depth has no return (the object may be in front of the gripper there)."""
+    from recon.backends.neural import NeuralBackend, NeuralConfig
+    from recon.backends.neural_fusion import free_depth
+
+    scene = sphere_scene(n_views=6, size=64, f=150.0)
+    f = GridField(np.full(3, -0.06), np.full(3, 0.06), (49, 49, 49), unit_m=0.0025)
+    inside = f.grid_points().norm(dim=-1) < 0.04
+    f.density_raw.data = torch.where(inside, inverse_softplus(50.0), inverse_softplus(0.3))[
+        None, None
+    ].float()
+    idx = list(range(6))
+    lo, hi = f.lo.numpy().astype(float), f.hi.numpy().astype(float)
+    pools = NeuralBackend(NeuralConfig(gripper_dilate_px=2))._pools(scene, idx, lo, hi)
+    out = rendered_frames(f, scene, idx, pools, step_m=0.0005, max_frames=3, stride=2)
+    for k, i in enumerate([0, 2, 5]):
+        raw = (scene.gripper_masks[i] > 0)[::2, ::2]
+        grown = out.gripper_masks[k] > 0
+        assert raw.any() and (grown & ~raw).any()
+        # the fingers' depth (the scene's kinematic depth is the same surface), and in the grown
+        # ring the sphere's or the background's: not where the fog in front renders opaque
+        measured = scene.depth_m[i][::2, ::2]
+        np.testing.assert_allclose(out.depth_m[k][grown], measured[grown], atol=1e-6)
+        off = ~grown & (out.object_masks[k] > 0)
+        # elsewhere the field's depth: the fog in front of the sphere renders opaque first
+        assert (out.depth_m[k][off] < measured[off] - 0.005).mean() > 0.5
+    # a return beyond the gripper (a wrong depth) is cut at the gripper; no return: nothing
+    raw = scene.gripper_masks[0] > 0
+    g = scene.gripper_depths[0]()
+    rows = np.flatnonzero(raw.any(1))
+    far, none = raw.copy(), raw.copy()
+    far[rows[len(rows) // 2] :] = False
+    none[: rows[len(rows) // 2]] = False
+    scene.depth_m[0] = np.where(far, g + 0.05, np.where(none, 0.0, scene.depth_m[0])).astype(np.float32)
+    free = free_depth(scene, 0)
+    np.testing.assert_allclose(free[far], g[far], atol=1e-6)
+    assert (free[none] == 0).all()
+    np.testing.assert_allclose(free[~raw], scene.depth_m[0][~raw], atol=1e-6)
+    scene.gripper_depths = []  # without kinematics: the measured depth as it is
+    free = free_depth(scene, 0)
+    np.testing.assert_allclose(free[far], g[far] + 0.05, atol=1e-6)
+    assert (free[none] == 0).all()
+
+
 def test_a_field_that_renders_nothing_is_refused_by_name() -> None:
     from recon.backends.neural import NeuralBackend, NeuralConfig
 
