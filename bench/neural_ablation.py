@@ -218,6 +218,22 @@ def surface_rates(
     return out
 
 
+def true_placement(ds: ScanDataset, inputs: FusionInput, frames: list[int]) -> np.ndarray | None:
+    """``X_ref_O`` (4x4) from the simulator's true object poses: where the reference truly lies in
+    the scan's frame O, averaged over ``frames`` (each frame gives ``X_WO_true^-1 X_WC X_CO``, which
+    differ by the tracking error: translations averaged, rotations by the nearest rotation to their
+    mean), or None without ground truth. It uses no reconstruction, so no variant's surface moves
+    it (the registration of a surface with a bulge moves the reference towards the bulge)."""
+    if not ds.has_ground_truth():
+        return None
+    Xs = np.stack([invert(ds.gt_X_WO(i)) @ ds.X_WC @ inputs.X_CO[i] for i in frames])
+    U, _, Vt = np.linalg.svd(Xs[:, :3, :3].sum(0))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    X = np.eye(4)
+    X[:3, :3], X[:3, 3] = R, Xs[:, :3, 3].mean(0)
+    return X
+
+
 def score(
     verts: np.ndarray,
     faces: np.ndarray,
@@ -485,6 +501,14 @@ def run_object(
             "train_s": float(rep["stage_wall_s"].get("fusion", time.perf_counter() - t0)),
         }
     ]
+    X_true = true_placement(ds, inputs, frames)
+    if X_true is not None:  # the tsdf row at the true placement too
+        rows[0].update(
+            {
+                f"{k}_true_pose": v
+                for k, v in surface_rates(raw, ref, X_true, samples, inputs=inputs, frames=frames).items()
+            }
+        )
     print(rows[-1], flush=True)
     # the reference surface where the tsdf row placed it, for the pixels the gripper hides
     ref_O = transform_points(
@@ -538,6 +562,16 @@ def run_object(
                 frames=frames,
             )
             row.update({f"{k}_tsdf_pose": v for k, v in tsdf_pose.items()})
+            if X_true is not None:
+                true_pose = surface_rates(
+                    trimesh.Trimesh(surf.vertices, surf.faces, process=False),
+                    ref,
+                    X_true,
+                    samples,
+                    inputs=inputs,
+                    frames=frames,
+                )
+                row.update({f"{k}_true_pose": v for k, v in true_pose.items()})
             row.update(fog)
             row.update({k: res.info[k] for k in ("train_s", "train_cpu_s", "iterations")})
             row["surface_s"] = surface_s

@@ -200,3 +200,42 @@ def test_gripper_only_is_the_surface_no_frame_sees_as_the_object() -> None:
     shown = on_cap & (facing[4] > 0.3)
     assert shown.sum() > 300
     assert seen[shown].mean() > 0.95 and (hidden & ~seen)[shown].mean() < 0.05
+
+
+def test_true_placement_is_the_mean_of_the_true_poses_in_the_scan_frame() -> None:
+    """``bench.neural_ablation.true_placement``: from the simulator's true object poses and the
+    tracked ones, where the reference lies in O (tracking noise of a few mm / degrees averages out),
+    and None without ground truth."""
+    from types import SimpleNamespace
+
+    from scipy.spatial.transform import Rotation
+
+    from bench.neural_ablation import true_placement
+    from robot.transforms import invert
+
+    rng = np.random.default_rng(3)
+    X_ref_O = np.eye(4)  # maps points in O to the reference's frame
+    X_ref_O[:3, :3] = Rotation.from_euler("xyz", [20, -35, 110], degrees=True).as_matrix()
+    X_ref_O[:3, 3] = [0.01, -0.02, 0.03]
+    X_WC = np.eye(4)
+    X_WC[:3, 3] = [0.5, 0.0, 0.4]
+    gt, X_CO = [], []
+    for _ in range(40):
+        X_WO = np.eye(4)
+        X_WO[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+        X_WO[:3, 3] = rng.normal(0, 0.1, 3)
+        noise = np.eye(4)  # the tracking's error in O
+        noise[:3, :3] = Rotation.from_rotvec(rng.normal(0, np.radians(1.0), 3)).as_matrix()
+        noise[:3, 3] = rng.normal(0, 0.002, 3)
+        gt.append(X_WO)
+        # the tracked X_CO that maps O to the camera: X_CW X_WO X_ref_O, off by the noise
+        X_CO.append(invert(X_WC) @ X_WO @ X_ref_O @ noise)
+    ds = SimpleNamespace(has_ground_truth=lambda: True, gt_X_WO=lambda i: gt[i], X_WC=X_WC)
+    X = true_placement(ds, SimpleNamespace(X_CO=X_CO), list(range(40)))  # type: ignore[arg-type]
+    assert X is not None
+    D = invert(X_ref_O) @ X  # identity when X maps O to the reference exactly
+    assert np.linalg.norm(D[:3, 3]) < 0.001
+    assert np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))) < 0.5
+    np.testing.assert_allclose(X[:3, :3] @ X[:3, :3].T, np.eye(3), atol=1e-9)
+    ds.has_ground_truth = lambda: False
+    assert true_placement(ds, SimpleNamespace(X_CO=X_CO), [0]) is None  # type: ignore[arg-type]
