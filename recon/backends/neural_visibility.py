@@ -48,8 +48,9 @@ def unseen_voxels(
 
     The rays: up to ``c.visibility_rays`` of the pixels whose ray crosses the box (``pools["vis"]``,
     flat indices, evenly drawn), through the trained field; a ray of a grown gripper-mask pixel
-    (``pools["gripper"]``) ends at its measured depth (the gripper is opaque, its own volume is
-    carved from the field). ``cams``: ``(K, X_OC, H, W, depth)`` as torch tensors. Unseen specks
+    (``pools["gripper"]``) sees all the way to its measured depth and no farther (the camera measured
+    that space free, where the field was not trained; the gripper is opaque), and one with no
+    return is not cast (as :func:`recon.backends.neural_fusion.free_depth`). ``cams``: ``(K, X_OC, H, W, depth)`` as torch tensors. Unseen specks
     narrower than 3 voxels (gaps between the drawn rays) are dropped by a morphological opening.
     """
     import torch
@@ -67,10 +68,17 @@ def unseen_voxels(
     for s in range(0, len(vis), chunk):
         pick = torch.as_tensor(vis[s : s + chunk], device=dev)
         d = depth[pick]
-        t_max = torch.where(gripper[pick] & (d > 0), d, torch.full_like(d, torch.inf))
-        f, pix = pick // (H * W), pick % (H * W)
-        flat, T = sample_voxels(field, pixel_rays(K, X_OC, f, pix % W, pix // W), step, t_max)
-        seen.scatter_reduce_(0, flat, T, reduce="amax")
+        grip = gripper[pick]
+        # a gripper ray: the camera measured free space up to the finger, whatever the field (not
+        # trained there) holds, so all of it is seen; with no return nothing is known of it
+        for rays_of, free in ((~grip, False), (grip & (d > 0), True)):
+            p = pick[rays_of]
+            if not len(p):
+                continue
+            f, pix = p // (H * W), p % (H * W)
+            t_max = d[rays_of] if free else None
+            flat, T = sample_voxels(field, pixel_rays(K, X_OC, f, pix % W, pix // W), step, t_max)
+            seen.scatter_reduce_(0, flat, torch.ones_like(T) if free else T, reduce="amax")
     hidden = (seen < c.seen_transmittance).reshape(field.shape).cpu().numpy()
     return np.asarray(ndimage.binary_opening(hidden, iterations=1), bool)
 

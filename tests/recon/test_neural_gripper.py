@@ -239,3 +239,48 @@ def test_true_placement_is_the_mean_of_the_true_poses_in_the_scan_frame() -> Non
     np.testing.assert_allclose(X[:3, :3] @ X[:3, :3].T, np.eye(3), atol=1e-9)
     ds.has_ground_truth = lambda: False
     assert true_placement(ds, SimpleNamespace(X_CO=X_CO), [0]) is None  # type: ignore[arg-type]
+
+
+def test_gripper_rays_see_the_measured_free_space_through_an_untrained_fog() -> None:
+    """``unseen_voxels``: a gripper pixel's ray sees all the way to its measured depth whatever the
+    field holds there (variant (iii) never trains it), and no farther; one with no return is not
+    cast. In a dense fog no other ray gets past its first voxels."""
+    from recon.backends.neural_field import GridField, inverse_softplus
+    from recon.backends.neural_visibility import unseen_voxels
+
+    scene = sphere_scene(n_views=6, size=64, f=150.0)
+    f = GridField(np.full(3, -0.07), np.full(3, 0.07), (57, 57, 57), unit_m=0.0025)
+    f.density_raw.data = torch.full((1, 1, 57, 57, 57), float(inverse_softplus(torch.tensor(5.0))))
+    idx = list(range(6))
+    c = NeuralConfig(gripper_dilate_px=0)
+    pools = NeuralBackend(c)._pools(scene, idx, f.lo.numpy().astype(float), f.hi.numpy().astype(float))
+    H, W = scene.depth_m[0].shape
+    depth = torch.as_tensor(np.stack([scene.depth_m[i] for i in idx])).reshape(-1)
+    cams = (
+        torch.as_tensor(scene.K, dtype=torch.float32),
+        torch.as_tensor(np.stack([np.linalg.inv(scene.X_CO[i]) for i in idx]), dtype=torch.float32),
+        H,
+        W,
+        depth,
+    )
+    hidden = unseen_voxels(f, pools, cams, c).reshape(-1)
+    pts = f.grid_points().reshape(-1, 3).numpy().astype(np.float64)
+    front = np.zeros(len(pts), bool)  # in front of a finger (by two voxels), in some frame
+    for i in idx:
+        p = pts @ scene.X_CO[i][:3, :3].T + scene.X_CO[i][:3, 3]
+        u = np.rint(p[:, 0] / p[:, 2] * scene.K[0, 0] + scene.K[0, 2]).astype(int)
+        v = np.rint(p[:, 1] / p[:, 2] * scene.K[1, 1] + scene.K[1, 2]).astype(int)
+        ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        d = np.zeros(len(pts))
+        d[ok] = scene.depth_m[i][v[ok], u[ok]]
+        g = np.zeros(len(pts), bool)
+        g[ok] = scene.gripper_masks[i][v[ok], u[ok]] > 0
+        front |= g & (p[:, 2] < d - 0.005) & (p[:, 2] > d - 0.02)
+    assert front.sum() > 100
+    assert not hidden[front].any()
+    # no return in the gripper pixels: their rays are not cast, and the fog hides that space
+    for i in idx:
+        scene.depth_m[i] = np.where(scene.gripper_masks[i] > 0, 0.0, scene.depth_m[i]).astype(np.float32)
+    depth = torch.as_tensor(np.stack([scene.depth_m[i] for i in idx])).reshape(-1)
+    hidden = unseen_voxels(f, pools, (*cams[:4], depth), c).reshape(-1)
+    assert hidden[front].mean() > 0.9
