@@ -14,8 +14,8 @@ shows from the cameras instead:
    defaults: free-space carving, unseen space inside, snapping onto the rendered points) as it
    fuses a camera's frames, with the frames' gripper masks (grown as for training) left out:
    the fingers are in front of the object in those pixels whatever the field renders there. Those
-   pixels only carve the free space the camera measured in front of them (:func:`free_depth`),
-   as the TSDF path carves them.
+   pixels carve at least the free space the camera measured in front of them (:func:`free_depth`),
+   as the TSDF path carves them, and beyond it what the field renders through the fingers.
 
 So a floater the field holds off the object shows as surface where the views agree on it, a
 surface cut by transparent rays shows as a hole where a camera looks into the cut, and what no
@@ -100,9 +100,11 @@ def rendered_frames(
     them (see the module docstring), every ``stride``-th pixel along both axes (the intrinsics
     scaled to match), as a :class:`FusionInput`: rendered depth, object masks where the field is
     opaque, the grown gripper masks of ``pools["gripper"]`` (one per frame of ``idx``), the
-    frames' colour and poses. In the grown gripper masks the depth is not the field's but the free
-    space the camera measured there (:func:`free_depth`): the fusion skips those pixels' distances
-    and carves that far only."""
+    frames' colour and poses. In the grown gripper masks (whose distances the fusion skips: it only
+    carves in front of them) the depth is the farther of the field's and the free space the camera
+    measured there (:func:`free_depth`): the fingers are in front of the object whatever the field
+    renders, so a fog the field keeps in front of them is carved, and what it renders behind them
+    (through their carved volume) is carved as before."""
     import torch
 
     from recon.backends.neural_render import pixel_rays
@@ -149,9 +151,9 @@ def rendered_frames(
     Ks = inputs.K.copy()
     Ks[:2] /= stride  # pixel (u', v') of the rendered frame is pixel (stride u', stride v')
     frames = [idx[k] for k in keep]
-    for k, i in enumerate(frames):  # the fingers' pixels: not the field's depth, the free space in front
+    for k, i in enumerate(frames):  # the fingers' pixels: at least the free space the camera measured
         if grip[k].any():
-            depth[k][grip[k]] = free_depth(inputs, i, stride)[grip[k]]
+            depth[k][grip[k]] = np.maximum(depth[k][grip[k]], free_depth(inputs, i, stride)[grip[k]])
     return FusionInput(
         Ks,
         [np.ascontiguousarray(inputs.rgb[i][::stride, ::stride]) for i in frames],
@@ -171,11 +173,11 @@ def free_depth(inputs: FusionInput, i: int, stride: int = 1) -> NDArray[np.float
     front of the gripper, and carving to it cut into the soup can, where 13 % of the gripper pixels
     have no return).
 
-    :func:`rendered_frames` puts it in the gripper pixels (the grown masks): the field is trained
-    without them (variant (iii)), so what it renders there is untrained fog or see-through, and a
-    fused depth from it either leaves the gap between finger and object unseen (counted inside: a
-    bulge round the fingers) or carves through the surface behind them. The TSDF path carves these
-    pixels the same way, from the same depth."""
+    :func:`rendered_frames` carves at least this far in the gripper pixels (the grown masks): the
+    field is trained without them (variant (iii)), so it may keep a fog in front of the fingers,
+    and a fused depth from it alone left the space between finger and object unseen (counted
+    inside: the soup can's top and the bowl's rim grew). The TSDF path carves these pixels the same
+    way, from the same depth."""
     d = np.asarray(inputs.depth_m[i], np.float32)[::stride, ::stride]
     if inputs.gripper_depths:
         g = np.asarray(inputs.gripper_depths[i](), np.float32)[::stride, ::stride]

@@ -102,20 +102,21 @@ def test_without_gripper_exclusion_the_fingers_pixels_are_fused_as_rendered() ->
     assert behind > 0  # the sphere behind the fingers is fused as object
 
 
-def test_the_fingers_pixels_carry_the_measured_free_space() -> None:
-    """With gripper exclusion, a rendered frame's gripper pixels (the grown masks) carry the measured
-    depth (the fusion carves the free space in front of them and no further), whatever the field
-    renders there, a fog or nothing; no farther than the gripper from kinematics, and nothing
-    where the depth has no return (the object may be in front of the gripper there)."""
+def test_the_fingers_pixels_carve_at_least_the_measured_free_space() -> None:
+    """With gripper exclusion, a rendered frame's gripper pixels (the grown masks) carry at least the
+    measured depth (the fusion carves the free space in front of them) where the field keeps a fog
+    in front of them, and the field's depth where it renders farther (through the fingers); the
+    measured free space stops at the gripper from kinematics and is nothing where the depth has no
+    return (the object may be in front of the gripper there)."""
     from recon.backends.neural import NeuralBackend, NeuralConfig
     from recon.backends.neural_fusion import free_depth
 
     scene = sphere_scene(n_views=6, size=64, f=150.0)
-    f = GridField(np.full(3, -0.06), np.full(3, 0.06), (49, 49, 49), unit_m=0.0025)
+    f = GridField(np.full(3, -0.08), np.full(3, 0.08), (65, 65, 65), unit_m=0.0025)
     inside = f.grid_points().norm(dim=-1) < 0.04
-    f.density_raw.data = torch.where(inside, inverse_softplus(50.0), inverse_softplus(0.3))[
-        None, None
-    ].float()
+    # a dense fog everywhere else: every ray renders opaque within a few mm of entering the box
+    fog = inverse_softplus(3.0)
+    f.density_raw.data = torch.where(inside, inverse_softplus(50.0), fog)[None, None].float()
     idx = list(range(6))
     lo, hi = f.lo.numpy().astype(float), f.hi.numpy().astype(float)
     pools = NeuralBackend(NeuralConfig(gripper_dilate_px=2))._pools(scene, idx, lo, hi)
@@ -131,6 +132,14 @@ def test_the_fingers_pixels_carry_the_measured_free_space() -> None:
         off = ~grown & (out.object_masks[k] > 0)
         # elsewhere the field's depth: the fog in front of the sphere renders opaque first
         assert (out.depth_m[k][off] < measured[off] - 0.005).mean() > 0.5
+    # a field that is the sphere and nothing else renders through the fingers: its depth stays there
+    f.density_raw.data = torch.where(inside, inverse_softplus(50.0), -10.0)[None, None].float()
+    clear = rendered_frames(f, scene, idx, pools, step_m=0.0005, max_frames=3, stride=2)
+    for k, i in enumerate([0, 2, 5]):
+        grown = clear.gripper_masks[k] > 0
+        measured = scene.depth_m[i][::2, ::2]
+        assert (clear.depth_m[k][grown] >= measured[grown] - 1e-6).all()
+        assert (clear.depth_m[k][grown] > measured[grown] + 0.005).mean() > 0.5
     # a return beyond the gripper (a wrong depth) is cut at the gripper; no return: nothing
     raw = scene.gripper_masks[0] > 0
     g = scene.gripper_depths[0]()
