@@ -482,7 +482,15 @@ class NeuralBackend:
         t0 = time.perf_counter()
         step = c.step_ratio * field.spacing
         frames = rendered_frames(
-            field, inputs, idx, pools, step, c.surface_opacity, c.surface_frames, c.surface_stride
+            field,
+            inputs,
+            idx,
+            pools,
+            step,
+            c.surface_opacity,
+            c.surface_frames,
+            c.surface_stride,
+            ring_depth=c.depth_weight > 0,  # the object's depth only where the recipe uses depth
         )
         closed = object_box(inputs, idx, c.unseen_margin_m, 0.0, pct=0.05) if c.fill_unseen else None
         res = fused_surface(field, frames, closed)

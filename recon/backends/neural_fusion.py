@@ -95,6 +95,7 @@ def rendered_frames(
     max_frames: int = 30,
     stride: int = 2,
     chunk: int = 16384,
+    ring_depth: bool = True,
 ) -> FusionInput:
     """Up to ``max_frames`` of the frames ``idx`` (evenly spaced) as the trained field renders
     them (see the module docstring), every ``stride``-th pixel along both axes (the intrinsics
@@ -104,7 +105,12 @@ def rendered_frames(
     carves in front of them) the depth is the farther of the field's and the free space the camera
     measured there (:func:`free_depth`): the fingers are in front of the object whatever the field
     renders, so a fog the field keeps in front of them is carved, and what it renders behind them
-    (through their carved volume) is carved as before."""
+    (through their carved volume) is carved as before. ``ring_depth`` off: only in the gripper mask
+    itself (the camera sees the gripper there, whose surface kinematics also knows), not in the ring
+    the masks were grown by, whose pixels are mostly the object's: their measured depth is depth of
+    the object, which a recipe without depth supervision must not use (on the scripted scans the
+    ring's depth alone took (iii)'s holes from 0.065 to 0.000 on the soup can and 0.138 to 0.050 on
+    the bowl)."""
     import torch
 
     from recon.backends.neural_render import pixel_rays
@@ -152,8 +158,9 @@ def rendered_frames(
     Ks[:2] /= stride  # pixel (u', v') of the rendered frame is pixel (stride u', stride v')
     frames = [idx[k] for k in keep]
     for k, i in enumerate(frames):  # the fingers' pixels: at least the free space the camera measured
-        if grip[k].any():
-            depth[k][grip[k]] = np.maximum(depth[k][grip[k]], free_depth(inputs, i, stride)[grip[k]])
+        where = grip[k] if ring_depth else grip[k] & (inputs.gripper_masks[i][::stride, ::stride] > 0)
+        if where.any():
+            depth[k][where] = np.maximum(depth[k][where], free_depth(inputs, i, stride)[where])
     return FusionInput(
         Ks,
         [np.ascontiguousarray(inputs.rgb[i][::stride, ::stride]) for i in frames],

@@ -132,6 +132,14 @@ def test_the_fingers_pixels_carve_at_least_the_measured_free_space() -> None:
         off = ~grown & (out.object_masks[k] > 0)
         # elsewhere the field's depth: the fog in front of the sphere renders opaque first
         assert (out.depth_m[k][off] < measured[off] - 0.005).mean() > 0.5
+    # without depth supervision only the gripper mask itself: the grown ring keeps the field's depth
+    no_ring = rendered_frames(f, scene, idx, pools, step_m=0.0005, max_frames=3, stride=2, ring_depth=False)
+    for k, i in enumerate([0, 2, 5]):
+        raw = (scene.gripper_masks[i] > 0)[::2, ::2]
+        ring = (out.gripper_masks[k] > 0) & ~raw
+        measured = scene.depth_m[i][::2, ::2]
+        np.testing.assert_allclose(no_ring.depth_m[k][raw], measured[raw], atol=1e-6)
+        assert (no_ring.depth_m[k][ring] < measured[ring] - 0.005).mean() > 0.5  # the fog's depth
     # a field that is the sphere and nothing else renders through the fingers: its depth stays there
     f.density_raw.data = torch.where(inside, inverse_softplus(50.0), -10.0)[None, None].float()
     clear = rendered_frames(f, scene, idx, pools, step_m=0.0005, max_frames=3, stride=2)
