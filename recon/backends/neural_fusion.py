@@ -14,8 +14,9 @@ shows from the cameras instead:
    defaults: free-space carving, unseen space inside, snapping onto the rendered points) as it
    fuses a camera's frames, with the frames' gripper masks (grown as for training) left out:
    the fingers are in front of the object in those pixels whatever the field renders there. Those
-   pixels carve at least the free space the camera measured in front of them (:func:`free_depth`),
-   as the TSDF path carves them, and beyond it what the field renders through the fingers.
+   pixels carve at least the free space the camera measured in front of them (:func:`free_depth`;
+   without depth supervision only in the gripper mask itself, not the ring it was grown by), as the
+   TSDF path carves them, and beyond it what the field renders through the fingers.
 
 So a floater the field holds off the object shows as surface where the views agree on it, a
 surface cut by transparent rays shows as a hole where a camera looks into the cut, and what no
@@ -180,11 +181,10 @@ def free_depth(inputs: FusionInput, i: int, stride: int = 1) -> NDArray[np.float
     front of the gripper, and carving to it cut into the soup can, where 13 % of the gripper pixels
     have no return).
 
-    :func:`rendered_frames` carves at least this far in the gripper pixels (the grown masks): the
-    field is trained without them (variant (iii)), so it may keep a fog in front of the fingers,
-    and a fused depth from it alone left the space between finger and object unseen (counted
-    inside: the soup can's top and the bowl's rim grew). The TSDF path carves these pixels the same
-    way, from the same depth."""
+    :func:`rendered_frames` carves at least this far in the gripper pixels: the field is trained
+    without them (variant (iii)), so it may keep a fog in front of the fingers, and a fused depth
+    from it alone carves only to the fog, leaving the space behind it unseen (counted inside). The
+    TSDF path carves these pixels the same way, from the same depth."""
     d = np.asarray(inputs.depth_m[i], np.float32)[::stride, ::stride]
     if inputs.gripper_depths:
         g = np.asarray(inputs.gripper_depths[i](), np.float32)[::stride, ::stride]
