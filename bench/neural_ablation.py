@@ -30,7 +30,9 @@ adds, ``gripper_hole_rate``: the hole rate over the reference surface some train
 behind the gripper (:func:`gripper_hidden`), and ``gripper_only_share`` / ``gripper_only_hole_rate``
 / ``elsewhere_hole_rate``: how much of the reference only the gripper's rays reach, the one part
 where (ii) and (iii) differ without a contest, and the holes there and elsewhere
-(:func:`surface_rates`). The TSDF row gives the same scores for comparison.
+(:func:`surface_rates`). Every rate also with the reference placed by the simulator's true poses
+(``*_true_pose``, :func:`true_placement`), which no variant's surface moves. The TSDF row gives the
+same scores for comparison.
 ``--masks truth`` trains the variants on the simulator's true masks instead of the pipeline's
 (which leave a few % of each frame's object pixels out, and (ii)-(iv) train those as transparent).
 ``--png`` writes renders of the four trained fields side by side (two training views).
