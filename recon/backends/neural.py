@@ -244,13 +244,14 @@ class NeuralBackend:
 
     def _pools(self, inputs: FusionInput, idx: list[int], lo: F64, hi: F64) -> dict[str, Any]:
         """Per used frame: which pixels train as object / as transparent, and which rays cross the box
-        (flat indices); the object masks and the grown gripper masks."""
+        (flat indices); the object masks, the grown gripper masks and the gripper masks themselves
+        (both empty without ``exclude_gripper``)."""
         c = self.config
         H, W = inputs.depth_m[0].shape
         corners = np.array(
             [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
         )
-        obj_idx, bg_idx, bg_tmax, vis_idx, alpha, gripd = [], [], [], [], [], []
+        obj_idx, bg_idx, bg_tmax, vis_idx, alpha, gripd, gripr = [], [], [], [], [], [], []
         free_space = c.exclude_gripper and c.gripper_free_space and bool(inputs.gripper_depths)
         for k, i in enumerate(idx):
             grip = inputs.gripper_masks[i] > 0
@@ -283,9 +284,11 @@ class NeuralBackend:
             vis_idx.append(base + np.flatnonzero(rect))
             alpha.append(obj)
             gripd.append(excl)
+            gripr.append(grip & excl)
         return {
             "vis": np.concatenate(vis_idx),
             "gripper": np.stack(gripd),
+            "gripper_raw": np.stack(gripr),
             "obj": np.concatenate(obj_idx),
             "bg": np.concatenate(bg_idx) if bg_idx else np.zeros(0, np.int64),
             "bg_tmax": np.concatenate(bg_tmax) if bg_tmax else np.zeros(0, np.float32),
