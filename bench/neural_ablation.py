@@ -27,7 +27,7 @@ space, not walls left inside the object, such as the tunnel (ii)'s transparent g
 the mesh level (a fog), ``fog_opacity`` / ``fog_px_rate``: the opacity the field renders on
 held-out frames where they see no object (:func:`rendered_fog`); a hole measure aimed at what (iii)
 adds, ``gripper_hole_rate``: the hole rate over the reference surface some training frame sees
-behind the gripper (:func:`gripper_hidden`), and ``gripper_only_share`` / ``gripper_only_hole_rate``
+behind the gripper (:func:`gripper_views`), and ``gripper_only_share`` / ``gripper_only_hole_rate``
 / ``elsewhere_hole_rate``: how much of the reference only the gripper's rays reach, the one part
 where (ii) and (iii) differ without a contest, and the holes there and elsewhere
 (:func:`surface_rates`). Every rate also with the reference placed by the simulator's true poses
@@ -166,14 +166,6 @@ def gripper_views(
     return hidden, seen
 
 
-def gripper_hidden(
-    points_O: np.ndarray, inputs: FusionInput, frames: list[int], margin_m: float = 0.003
-) -> np.ndarray:
-    """True for points (N, 3) in O that some frame of ``frames`` sees behind the gripper
-    (:func:`gripper_views`' ``hidden``)."""
-    return gripper_views(points_O, inputs, frames, margin_m)[0]
-
-
 def surface_rates(
     raw: trimesh.Trimesh,
     reference: trimesh.Trimesh,
@@ -186,7 +178,7 @@ def surface_rates(
     """Floater and hole rates (area-sampled, ``tol_m``) of a raw surface placed by ``X_ref_raw``
     (``floater_out_rate``: the floaters outside the reference, in free space);
     with ``inputs`` and ``frames`` also ``gripper_hole_rate``: the hole rate over the reference
-    surface some of those frames see behind the gripper (:func:`gripper_hidden`), and the share
+    surface some of those frames see behind the gripper (:func:`gripper_views`), and the share
     of the reference that is (``gripper_hidden_share``); ``gripper_only_share``, the share of the
     reference that only the gripper's rays reach (hidden behind it in some frame, seen as the object
     in none, :func:`gripper_views`), and the hole rates over it (``gripper_only_hole_rate``) and over
