@@ -244,14 +244,15 @@ class NeuralBackend:
 
     def _pools(self, inputs: FusionInput, idx: list[int], lo: F64, hi: F64) -> dict[str, Any]:
         """Per used frame: which pixels train as object / as transparent, and which rays cross the box
-        (flat indices); the object masks, the grown gripper masks and the gripper masks themselves
-        (both empty without ``exclude_gripper``)."""
+        (flat indices); the object masks, the grown gripper masks and the pixels whose measured free
+        space the surface extraction uses (``measured_free``: the grown masks with depth supervision,
+        the gripper masks themselves without; both empty without ``exclude_gripper``)."""
         c = self.config
         H, W = inputs.depth_m[0].shape
         corners = np.array(
             [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
         )
-        obj_idx, bg_idx, bg_tmax, vis_idx, alpha, gripd, gripr = [], [], [], [], [], [], []
+        obj_idx, bg_idx, bg_tmax, vis_idx, alpha, gripd, freed = [], [], [], [], [], [], []
         free_space = c.exclude_gripper and c.gripper_free_space and bool(inputs.gripper_depths)
         for k, i in enumerate(idx):
             grip = inputs.gripper_masks[i] > 0
@@ -284,11 +285,14 @@ class NeuralBackend:
             vis_idx.append(base + np.flatnonzero(rect))
             alpha.append(obj)
             gripd.append(excl)
-            gripr.append(grip & excl)
+            # whose measured free space counts after training: with depth supervision the grown
+            # masks', without it the gripper masks' own (the ring is mostly the object, its depth
+            # the object's)
+            freed.append(excl if c.depth_weight > 0 else grip & excl)
         return {
             "vis": np.concatenate(vis_idx),
             "gripper": np.stack(gripd),
-            "gripper_raw": np.stack(gripr),
+            "measured_free": np.stack(freed),
             "obj": np.concatenate(obj_idx),
             "bg": np.concatenate(bg_idx) if bg_idx else np.zeros(0, np.int64),
             "bg_tmax": np.concatenate(bg_tmax) if bg_tmax else np.zeros(0, np.float32),
@@ -493,7 +497,6 @@ class NeuralBackend:
             c.surface_opacity,
             c.surface_frames,
             c.surface_stride,
-            ring_depth=c.depth_weight > 0,  # the object's depth only where the recipe uses depth
         )
         closed = object_box(inputs, idx, c.unseen_margin_m, 0.0, pct=0.05) if c.fill_unseen else None
         res = fused_surface(field, frames, closed)

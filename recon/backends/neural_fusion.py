@@ -96,7 +96,6 @@ def rendered_frames(
     max_frames: int = 30,
     stride: int = 2,
     chunk: int = 16384,
-    ring_depth: bool = True,
 ) -> FusionInput:
     """Up to ``max_frames`` of the frames ``idx`` (evenly spaced) as the trained field renders
     them (see the module docstring), every ``stride``-th pixel along both axes (the intrinsics
@@ -106,8 +105,8 @@ def rendered_frames(
     carves in front of them) the depth is the farther of the field's and the free space the camera
     measured there (:func:`free_depth`): the fingers are in front of the object whatever the field
     renders, so a fog the field keeps in front of them is carved, and what it renders behind them
-    (through their carved volume) is carved as before. ``ring_depth`` off: only in the gripper mask
-    itself (the camera sees the gripper there, whose surface kinematics also knows), not in the ring
+    (through their carved volume) is carved as before. Only in ``pools["measured_free"]``: without
+    depth supervision the gripper mask itself (the camera sees the gripper there, whose surface kinematics also knows), not in the ring
     the masks were grown by, whose pixels are mostly the object's: their measured depth is depth of
     the object, which a recipe without depth supervision must not use (on the scripted scans the
     ring's depth alone took (iii)'s holes from 0.065 to 0.000 on the soup can and 0.138 to 0.050 on
@@ -158,8 +157,9 @@ def rendered_frames(
     Ks = inputs.K.copy()
     Ks[:2] /= stride  # pixel (u', v') of the rendered frame is pixel (stride u', stride v')
     frames = [idx[k] for k in keep]
+    free_px = np.asarray(pools["measured_free"], bool)[keep][:, ::stride, ::stride]
     for k, i in enumerate(frames):  # the fingers' pixels: at least the free space the camera measured
-        where = grip[k] if ring_depth else grip[k] & (inputs.gripper_masks[i][::stride, ::stride] > 0)
+        where = free_px[k]
         if where.any():
             depth[k][where] = np.maximum(depth[k][where], free_depth(inputs, i, stride)[where])
     return FusionInput(

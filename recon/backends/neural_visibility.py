@@ -51,7 +51,7 @@ def unseen_voxels(
     (``pools["gripper"]``) sees all the way to its measured depth and no farther (the camera measured
     that space free, where the field was not trained; the gripper is opaque), and one with no
     return is not cast (as :func:`recon.backends.neural_fusion.free_depth`); without depth
-    supervision only the gripper mask's own pixels (``pools["gripper_raw"]``) do, and the ring the
+    supervision only the gripper mask's own pixels (``pools["measured_free"]``) do, and the ring the
     mask was grown by is rendered through the field like any other pixel. ``cams``: ``(K, X_OC, H, W, depth)`` as torch tensors. Unseen specks
     narrower than 3 voxels (gaps between the drawn rays) are dropped by a morphological opening.
     """
@@ -66,19 +66,15 @@ def unseen_voxels(
     seen = torch.zeros(N, device=dev)
     vis = pools["vis"]
     vis = vis[np.linspace(0, len(vis) - 1, min(len(vis), c.visibility_rays)).astype(np.int64)]
-    gripper = torch.as_tensor(pools["gripper"], device=dev).reshape(-1)
-    # whose measured free space counts: with depth supervision the grown masks', without it the
-    # gripper masks' own (the ring they were grown by is mostly the object, its depth the object's)
-    free_of = pools["gripper"] if c.depth_weight > 0 else pools.get("gripper_raw", pools["gripper"])
-    free_px = torch.as_tensor(free_of, device=dev).reshape(-1)
+    free_px = torch.as_tensor(pools["measured_free"], device=dev).reshape(-1)
     for s in range(0, len(vis), chunk):
         pick = torch.as_tensor(vis[s : s + chunk], device=dev)
         d = depth[pick]
-        grip, fp = gripper[pick], free_px[pick]
+        fp = free_px[pick]
         # a gripper ray: the camera measured free space up to the finger, whatever the field (not
         # trained there) holds, so all of it is seen; with no return nothing is known of it (the
         # ring's rays without depth supervision: through the field, as any other)
-        for rays_of, free in ((~grip | (grip & ~fp), False), (grip & fp & (d > 0), True)):
+        for rays_of, free in ((~fp, False), (fp & (d > 0), True)):
             p = pick[rays_of]
             if not len(p):
                 continue

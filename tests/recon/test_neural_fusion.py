@@ -133,7 +133,8 @@ def test_the_fingers_pixels_carve_at_least_the_measured_free_space() -> None:
         # elsewhere the field's depth: the fog in front of the sphere renders opaque first
         assert (out.depth_m[k][off] < measured[off] - 0.005).mean() > 0.5
     # without depth supervision only the gripper mask itself: the grown ring keeps the field's depth
-    no_ring = rendered_frames(f, scene, idx, pools, step_m=0.0005, max_frames=3, stride=2, ring_depth=False)
+    nd_pools = NeuralBackend(NeuralConfig(gripper_dilate_px=2, depth_weight=0.0))._pools(scene, idx, lo, hi)
+    no_ring = rendered_frames(f, scene, idx, nd_pools, step_m=0.0005, max_frames=3, stride=2)
     for k, i in enumerate([0, 2, 5]):
         raw = (scene.gripper_masks[i] > 0)[::2, ::2]
         ring = (out.gripper_masks[k] > 0) & ~raw

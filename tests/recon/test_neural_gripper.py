@@ -283,7 +283,10 @@ def test_gripper_rays_see_the_measured_free_space_through_an_untrained_fog() -> 
     wpools = NeuralBackend(wide)._pools(scene, idx, f.lo.numpy().astype(float), f.hi.numpy().astype(float))
     with_ring = unseen_voxels(f, wpools, cams, wide).reshape(-1)
     no_depth = NeuralConfig(gripper_dilate_px=3, depth_weight=0.0)
-    without_ring = unseen_voxels(f, wpools, cams, no_depth).reshape(-1)
+    npools = NeuralBackend(no_depth)._pools(
+        scene, idx, f.lo.numpy().astype(float), f.hi.numpy().astype(float)
+    )
+    without_ring = unseen_voxels(f, npools, cams, no_depth).reshape(-1)
     assert not without_ring[front].any()  # the gripper mask's own free space is still seen
     assert (without_ring & ~with_ring).sum() > 50 and not (with_ring & ~without_ring).any()
     # no return in the gripper pixels: their rays are not cast, and the fog hides that space
