@@ -37,8 +37,10 @@ same scores for comparison.
 (which leave a few % of each frame's object pixels out, and (ii)-(iv) train those as transparent).
 ``--png`` writes renders of the four trained fields side by side (two training views).
 ``--variants`` trains only the named ones (also :data:`EXTRA_VARIANTS`' ``iii_free_space``);
-``--init-density`` sets the fog every variant's grid starts from (default: the backend's), the prior
-of the space no ray trains (docs/neural.md). ``--capture loop`` scans with the scan loop (two
+``--seeds N`` trains each variant with seeds 0..N-1 (the training's chance only, on the same scan:
+the yardstick a difference between variants is read against) and adds their mean and standard
+deviation per variant (:func:`seed_summary`). ``--init-density`` sets the fog every variant's grid
+starts from (default: the backend's), the prior of the space no ray trains (docs/neural.md). ``--capture loop`` scans with the scan loop (two
 display grasps and regrasps, :func:`bench.recon.capture_by_loop`) instead of the scripted single
 grasp. Per variant also the held-out object pixels' rendered opacity, holes and PSNR
 (:func:`rendered_object`), and the thesis' own picture of what (iii) fixes (its figure 5.1, (h)
@@ -68,7 +70,7 @@ from scipy.spatial import cKDTree
 
 from bench.objects import object_sources
 from bench.recon import _reference, capture_by_loop, capture_object
-from bench.report import write_results
+from bench.report import markdown_table, write_results
 from recon.backends import FusionInput
 from recon.backends.neural import SURFACES, NeuralBackend, NeuralConfig, training_frames
 from recon.dataset import ScanDataset, read_matrix
@@ -456,12 +458,15 @@ def run_object(
     both_surfaces: bool = True,
     variants: list[str] | None = None,
     capture: str = "scripted",
+    seeds: tuple[int, ...] = (0,),
 ) -> list[dict[str, Any]]:
     """Capture, reconstruct with tsdf, train the four variants and score them (``masks``: see
     :func:`fusion_input`; the tsdf row always uses the pipeline's): one row per variant and surface
     (``cfg.surface``, and with ``both_surfaces`` also the other way of :data:`SURFACES`, taken from
     the same trained field; ``variants``: the names of :data:`VARIANTS` and :data:`EXTRA_VARIANTS` to
-    train, default the four of :data:`VARIANTS`)."""
+    train, default the four of :data:`VARIANTS`; ``seeds``: each variant is trained once per seed, the
+    training's only source of chance, ray batches and background colours; a row per seed, the
+    renders from the first)."""
     scan = work / f"scan_{label}" if capture == "scripted" else work / f"scan_{label}_loop"
     if not (scan / "meta.json").is_file():
         if capture == "scripted":
@@ -513,65 +518,72 @@ def run_object(
     known = {**VARIANTS, **EXTRA_VARIANTS}
     chosen = VARIANTS if variants is None else {k: v for k, v in known.items() if k in variants}
     for name, switches in chosen.items():
-        vc = NeuralConfig(**{**asdict(cfg), **switches})
-        b = NeuralBackend(vc)
-        t0 = time.perf_counter()
-        res = b.reconstruct(
-            inputs, progress=lambda f, s: print(f"    {s}", flush=True) if "00/" in s else None
-        )
-        print(f"  {name}: reconstruct {time.perf_counter() - t0:.1f} s {res.info}", flush=True)
-        trained[name] = b
-        fog = {
-            **rendered_fog(b, inputs),
-            **rendered_object(b, inputs),
-            **rendered_hidden(b, inputs, ref_O),
-        }
-        for how in surfaces:
-            t1 = time.perf_counter()
-            surf = res if how == vc.surface else b.surface(inputs, how)
-            # the extraction's wall time (for the trained surface: all of reconstruct but training)
-            surface_s = res.info["wall_s"] - res.info["train_s"] if surf is res else time.perf_counter() - t1
-            # the raw surface, for a look at where its floaters and holes are (work/surfaces_LABEL/)
-            keep = work / (f"surfaces_{label}" if capture == "scripted" else f"surfaces_{label}_loop")
-            keep.mkdir(exist_ok=True)
-            trimesh.Trimesh(surf.vertices, surf.faces, process=False).export(
-                keep / f"{name}_{how}_{masks}.ply"
+        for seed in seeds:
+            vc = NeuralConfig(**{**asdict(cfg), **switches, "seed": seed})
+            b = NeuralBackend(vc)
+            t0 = time.perf_counter()
+            res = b.reconstruct(
+                inputs, progress=lambda f, s: print(f"    {s}", flush=True) if "00/" in s else None
             )
-            row = {
-                "object": label,
-                "variant": name,
-                "surface": how,
-                "masks": masks,
-                "capture": capture,
-                **score(surf.vertices, surf.faces, surf.vertex_observed, ref, samples, inputs, frames),
+            print(
+                f"  {name} (seed {seed}): reconstruct {time.perf_counter() - t0:.1f} s {res.info}", flush=True
+            )
+            trained.setdefault(name, b)
+            tag = name if seed == seeds[0] else f"{name}_seed{seed}"
+            fog = {
+                **rendered_fog(b, inputs),
+                **rendered_object(b, inputs),
+                **rendered_hidden(b, inputs, ref_O),
             }
-            # the same rates with the reference placed as for the tsdf row: every variant shares the
-            # poses, so this placement does not depend on how well a poor surface registers
-            tsdf_pose = surface_rates(
-                trimesh.Trimesh(surf.vertices, surf.faces, process=False),
-                ref,
-                np.asarray(rows[0]["X_ref_raw"]),
-                samples,
-                inputs=inputs,
-                frames=frames,
-            )
-            row.update({f"{k}_tsdf_pose": v for k, v in tsdf_pose.items()})
-            if X_true is not None:
-                true_pose = surface_rates(
+            for how in surfaces:
+                t1 = time.perf_counter()
+                surf = res if how == vc.surface else b.surface(inputs, how)
+                # the extraction's wall time (for the trained surface: all of reconstruct but training)
+                surface_s = (
+                    res.info["wall_s"] - res.info["train_s"] if surf is res else time.perf_counter() - t1
+                )
+                # the raw surface, for a look at where its floaters and holes are (work/surfaces_LABEL/)
+                keep = work / (f"surfaces_{label}" if capture == "scripted" else f"surfaces_{label}_loop")
+                keep.mkdir(exist_ok=True)
+                trimesh.Trimesh(surf.vertices, surf.faces, process=False).export(
+                    keep / f"{tag}_{how}_{masks}.ply"
+                )
+                row = {
+                    "object": label,
+                    "variant": name,
+                    "seed": seed,
+                    "surface": how,
+                    "masks": masks,
+                    "capture": capture,
+                    **score(surf.vertices, surf.faces, surf.vertex_observed, ref, samples, inputs, frames),
+                }
+                # the same rates with the reference placed as for the tsdf row: every variant shares the
+                # poses, so this placement does not depend on how well a poor surface registers
+                tsdf_pose = surface_rates(
                     trimesh.Trimesh(surf.vertices, surf.faces, process=False),
                     ref,
-                    X_true,
+                    np.asarray(rows[0]["X_ref_raw"]),
                     samples,
                     inputs=inputs,
                     frames=frames,
                 )
-                row.update({f"{k}_true_pose": v for k, v in true_pose.items()})
-            row.update(fog)
-            row.update({k: res.info[k] for k in ("train_s", "train_cpu_s", "iterations")})
-            row["surface_s"] = surface_s
-            row["samples_per_ray"] = res.info["samples_per_ray"]
-            rows.append(row)
-            print(row, flush=True)
+                row.update({f"{k}_tsdf_pose": v for k, v in tsdf_pose.items()})
+                if X_true is not None:
+                    true_pose = surface_rates(
+                        trimesh.Trimesh(surf.vertices, surf.faces, process=False),
+                        ref,
+                        X_true,
+                        samples,
+                        inputs=inputs,
+                        frames=frames,
+                    )
+                    row.update({f"{k}_true_pose": v for k, v in true_pose.items()})
+                row.update(fog)
+                row.update({k: res.info[k] for k in ("train_s", "train_cpu_s", "iterations")})
+                row["surface_s"] = surface_s
+                row["samples_per_ray"] = res.info["samples_per_ray"]
+                rows.append(row)
+                print(row, flush=True)
     if png_dir is not None:
         try:  # a failed picture must not lose the rows
             suffix = ("" if masks == "pipeline" else f"_{masks}_masks") + (
@@ -582,6 +594,40 @@ def run_object(
         except Exception as exc:
             print(f"  renders failed: {type(exc).__name__}: {exc}", flush=True)
     return rows
+
+
+SUMMARY_KEYS = (
+    "hole_rate",
+    "hole_rate_true_pose",
+    "floater_rate",
+    "floater_rate_true_pose",
+    "gripper_only_hole_rate_true_pose",
+    "elsewhere_hole_rate_true_pose",
+    "hidden_hole_px_rate",
+    "chamfer_mm",
+)
+"""The rates :func:`seed_summary` gives the spread of."""
+
+
+def seed_summary(rows: list[dict[str, Any]], keys: tuple[str, ...] = SUMMARY_KEYS) -> list[dict[str, Any]]:
+    """Per object, variant and surface trained with two seeds or more: the mean and the sample standard
+    deviation over the seeds of each of ``keys`` (the spread that training's chance alone gives the
+    same scan, the yardstick a difference between two variants is read against)."""
+    groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+    for r in rows:
+        if "seed" in r:
+            groups.setdefault((r["object"], r["variant"], r["surface"]), []).append(r)
+    out = []
+    for (obj, variant, surface), rs in groups.items():
+        if len(rs) < 2:
+            continue
+        row: dict[str, Any] = {"object": obj, "variant": variant, "surface": surface, "seeds": len(rs)}
+        for k in keys:
+            v = np.array([r[k] for r in rs if isinstance(r.get(k), int | float)], float)
+            if len(v) == len(rs):
+                row[f"{k}_mean"], row[f"{k}_sd"] = float(v.mean()), float(v.std(ddof=1))
+        out.append(row)
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -644,9 +690,17 @@ def main(argv: list[str] | None = None) -> None:
         help="how each object is scanned: the scripted single top grasp and wrist turn (bench.recon), or"
         " the autonomous scan loop (two near-perpendicular display grasps and regrasps, the product's scan)",
     )
+    ap.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        help="train each variant with seeds 0..N-1 (a row per seed and a mean / sd summary per variant)",
+    )
     ap.add_argument("--stack-every", type=float, default=0.0, help="dump stacks every S seconds (0: off)")
     ap.add_argument("--work", type=Path, default=None, help="keep scans and runs here (default: a temp dir)")
     args = ap.parse_args(argv)
+    if args.seeds < 1:
+        ap.error(f"--seeds must be >= 1, got {args.seeds}")
     if args.stack_every > 0:  # where a stage hangs: every thread's stack to stderr
         import faulthandler
 
@@ -691,15 +745,25 @@ def main(argv: list[str] | None = None) -> None:
                         args.surface == "both",
                         variants,
                         args.capture,
+                        tuple(range(args.seeds)),
                     )
                 )
             except Exception as exc:
                 rows.append({"object": label, "error": f"{type(exc).__name__}: {exc}"})
                 print(rows[-1], flush=True)
     targets = {"iv_chamfer_vs_tsdf": 1.5, "train_s": 600.0}
+    summary = seed_summary(rows)
     write_results(
-        args.json, "neural_ablation", {"rows": rows, "config": asdict(cfg), "targets": targets}, rows
+        args.json,
+        "neural_ablation",
+        {"rows": rows, "seed_summary": summary, "config": asdict(cfg), "targets": targets},
+        rows,
     )
+    if summary:
+        table = markdown_table(summary)
+        with args.json.with_suffix(".md").open("a", encoding="utf-8") as fh:
+            fh.write(f"\n## Over the seeds\n\n{table}\n")
+        print(f"\nover the seeds:\n{table}")
 
 
 if __name__ == "__main__":

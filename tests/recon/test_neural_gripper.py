@@ -295,3 +295,38 @@ def test_gripper_rays_see_the_measured_free_space_through_an_untrained_fog() -> 
     depth = torch.as_tensor(np.stack([scene.depth_m[i] for i in idx])).reshape(-1)
     hidden = unseen_voxels(f, pools, (*cams[:4], depth), c).reshape(-1)
     assert hidden[front].mean() > 0.9
+
+
+def test_seed_summary_is_the_mean_and_sample_sd_over_the_seeds_of_each_variant() -> None:
+    """``bench.neural_ablation.seed_summary``: one row per object, variant and surface trained with
+    two seeds or more (the tsdf row and a single-seed variant get none), the mean and the sample
+    standard deviation (ddof 1) of each rate, a rate missing from some seed's row left out."""
+    from bench.neural_ablation import seed_summary
+
+    rows: list[dict[str, object]] = [
+        {"object": "can", "variant": "tsdf", "surface": "tsdf", "hole_rate": 0.0}
+    ]
+    for seed, (hole, floater) in enumerate([(0.02, 0.1), (0.04, 0.3), (0.09, 0.2)]):
+        rows.append(
+            {
+                "object": "can",
+                "variant": "ii_alpha",
+                "seed": seed,
+                "surface": "rendered_depth",
+                "hole_rate": hole,
+            }
+        )
+        rows[-1]["floater_rate"] = floater if seed else "-"  # one seed lacks it
+    rows.append(
+        {"object": "can", "variant": "iii_gripper", "seed": 0, "surface": "rendered_depth", "hole_rate": 0.01}
+    )
+    (row,) = seed_summary(rows, ("hole_rate", "floater_rate"))
+    assert (row["object"], row["variant"], row["surface"], row["seeds"]) == (
+        "can",
+        "ii_alpha",
+        "rendered_depth",
+        3,
+    )
+    assert row["hole_rate_mean"] == pytest.approx(0.05)
+    assert row["hole_rate_sd"] == pytest.approx(np.std([0.02, 0.04, 0.09], ddof=1))
+    assert "floater_rate_mean" not in row
