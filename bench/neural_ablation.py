@@ -511,7 +511,8 @@ def run_object(
     print(rows[-1], flush=True)
     # the reference surface where the tsdf row placed it, for the pixels the gripper hides
     ref_O = transform_points(
-        np.asarray(rows[0]["X_ref_raw"]), np.asarray(trimesh.sample.sample_surface(ref, 400_000, seed=0)[0])
+        invert(np.asarray(rows[0]["X_ref_raw"])),  # X_ref_raw maps O to the reference's frame
+        np.asarray(trimesh.sample.sample_surface(ref, 400_000, seed=0)[0]),
     )
     trained: dict[str, NeuralBackend] = {}
     surfaces = [cfg.surface] + [h for h in SURFACES if h != cfg.surface] if both_surfaces else [cfg.surface]
