@@ -18,7 +18,9 @@ by the simulator's true poses, :func:`bench.neural_ablation.true_placement`), sp
   ``gripper_free_space`` trains as transparent reaches into the box).
 
 A region that only object rays cross is placed by the photometric fit alone in (iii): what decides
-between a recessed face and a cap over it (docs/neural.md). Prints the counts as JSON (``label``: the object).
+between a recessed face and a cap over it (docs/neural.md). Prints the counts as JSON (``label``: the
+object), with ``top_elevation_deg``: the least, median and greatest angle at which the frames look
+down onto the box's top face (:func:`top_elevation_deg`).
 """
 
 from __future__ import annotations
@@ -103,6 +105,21 @@ def region_rays(
     return {**out, "frames": len(frames), "frames_crossed": crossed}
 
 
+def top_elevation_deg(
+    inputs: FusionInput, frames: list[int], X_RO: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> np.ndarray:
+    """Per frame, how steeply the camera looks down onto the box's top face (the plane ``z = hi[2]``
+    of R, facing +z): the angle (degrees) between the face's plane and the line of sight to the
+    face's centre, positive when the camera sees the face's front (90 straight down onto it)."""
+    c = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2]])
+    out = []
+    for f in frames:
+        X_CR = inputs.X_CO[f] @ invert(X_RO)
+        p = X_CR[:3, :3] @ c + X_CR[:3, 3]  # the face's centre in the camera
+        out.append(np.degrees(np.arcsin(-(p / np.linalg.norm(p)) @ X_CR[:3, 2])))
+    return np.array(out)
+
+
 def main(argv: list[str] | None = None) -> None:
     from bench.neural_ablation import fusion_input, true_placement
     from recon.backends.neural import NeuralConfig, training_frames
@@ -132,7 +149,9 @@ def main(argv: list[str] | None = None) -> None:
     if X_RO is None:
         raise SystemExit(f"{scan}: no ground truth (the simulator's poses) to place the reference by")
     counts = region_rays(inputs, frames, X_RO, box[:3], box[3:], args.dilate_px, args.margin_m)
-    print(json.dumps({"label": args.object, "box_m": box.tolist(), **counts}))
+    el = top_elevation_deg(inputs, frames, X_RO, box[:3], box[3:])
+    top = {"top_elevation_deg": [round(float(q), 1) for q in np.percentile(el, [0, 50, 100])]}
+    print(json.dumps({"label": args.object, "box_m": box.tolist(), **counts, **top}))
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from bench.neural_rays import box_entry, region_rays
@@ -41,7 +42,10 @@ def test_box_entry_is_where_the_ray_enters_the_box_along_the_camera_z() -> None:
     X_RO[:3, 3] = [0.02, 0.0, -0.01]
     X_RC = X_RO @ np.linalg.inv(X_CO)
     c = X_RC[:3, :3] @ [0.0, 0.0, 1.0] + X_RC[:3, 3]  # 1 m along the camera's axis, in R
-    lo, hi = c - [0.06, 0.05, 0.07], c + np.array([0.05, 0.07, 0.08])  # a box there, turned against the camera
+    lo, hi = (
+        c - [0.06, 0.05, 0.07],
+        c + np.array([0.05, 0.07, 0.08]),
+    )  # a box there, turned against the camera
     scene = _scene(X_CO, 1.0)
     t = box_entry(scene, 0, X_RO, lo, hi)
     v, u = np.mgrid[0:H, 0:W]
@@ -94,3 +98,20 @@ def test_region_rays_counts_each_class_of_pixel_crossing_the_box() -> None:
         _scene(np.eye(4), 1.0), [0], np.eye(4), lo - np.array([0, 0, 2.0]), hi - np.array([0, 0, 2.0])
     )
     assert far["frames_crossed"] == 0 and far["object"] == 0  # a box behind the camera
+
+
+def test_top_elevation_is_how_steeply_the_camera_looks_down_onto_the_box_top() -> None:
+    """A camera looking along O's z: a box whose top faces the camera is seen at 90 degrees; the
+    same box turned 90 degrees about x shows its top edge-on (0); turned 60 degrees, at 30."""
+    from bench.neural_rays import top_elevation_deg
+
+    lo, hi = np.array([-0.05, -0.05, -0.05]), np.array([0.05, 0.05, 0.05])
+    for turn, expected in ((180.0, 90.0), (90.0, 0.0), (120.0, 30.0)):
+        X_RO = np.eye(4)  # R's +z (the top's normal) points back at the camera after the turn
+        X_RO[:3, :3] = Rotation.from_euler("x", turn, degrees=True).as_matrix().T
+        X_RO[:3, 3] = X_RO[:3, :3] @ [0.0, 0.0, -1.0]  # R's origin (the box's centre) at z = 1 m in O
+        top = X_RO[:3, :3].T @ ([0, 0, hi[2]] - X_RO[:3, 3])  # the top face's centre in O
+        X_CO = np.eye(4)
+        X_CO[:3, 3] = [0.0, 0.0, 1.0] - top  # the camera sees the top's centre on its axis, 1 m away
+        el = top_elevation_deg(_scene(X_CO, 1.0), [0], X_RO, lo, hi)
+        assert el[0] == pytest.approx(expected, abs=1e-6)
