@@ -39,7 +39,8 @@ same scores for comparison.
 ``--variants`` trains only the named ones (also :data:`EXTRA_VARIANTS`' ``iii_free_space``);
 ``--seeds N`` trains each variant with seeds 0..N-1 (the training's chance only, on the same scan:
 the yardstick a difference between variants is read against) and adds their mean and standard
-deviation per variant (:func:`seed_summary`). ``--init-density`` sets the fog every variant's grid
+deviation per variant (:func:`seed_summary`), and a picture of the hole rates per seed
+(``--png``/``neural_ablation_seeds.png``, :func:`bench.plots.plot_seed_holes`). ``--init-density`` sets the fog every variant's grid
 starts from (default: the backend's), the prior of the space no ray trains (docs/neural.md). ``--capture loop`` scans with the scan loop (two
 display grasps and regrasps, :func:`bench.recon.capture_by_loop`) instead of the scripted single
 grasp. Per variant also the held-out object pixels' rendered opacity, holes and PSNR
@@ -765,6 +766,12 @@ def main(argv: list[str] | None = None) -> None:
         with args.json.with_suffix(".md").open("a", encoding="utf-8") as fh:
             fh.write(f"\n## Over the seeds\n\n{table}\n")
         print(f"\nover the seeds:\n{table}")
+        from bench.plots import plot_seed_holes
+
+        try:  # after the results are written: a failed picture must not lose them
+            print(f"  seeds: {plot_seed_holes(rows, args.png / 'neural_ablation_seeds.png')}")
+        except Exception as exc:
+            print(f"  seeds plot failed: {type(exc).__name__}: {exc}", flush=True)
 
 
 if __name__ == "__main__":

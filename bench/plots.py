@@ -77,3 +77,78 @@ def plot_collision_pieces(asset_dir: Path | str, out_png: Path | str, title: str
     fig.savefig(out, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return out
+
+
+SEED_RATES = (
+    ("hole_rate_true_pose", "whole surface", "o"),
+    ("gripper_only_hole_rate_true_pose", "only the gripper's rays reach", "v"),
+    ("elsewhere_hole_rate_true_pose", "elsewhere", "s"),
+)
+"""What :func:`plot_seed_holes` draws per seed: the row's key, its legend and marker."""
+
+
+def plot_seed_holes(rows: list[dict[str, Any]], out_png: Path | str) -> Path:
+    """:mod:`bench.neural_ablation` rows trained with several seeds (``seed`` set): one panel per
+    object, per variant a dot per seed for each of :data:`SEED_RATES` (the hole rates at the true
+    placement), so that a difference between two variants can be read against the seeds' spread."""
+    seeded = [r for r in rows if "seed" in r]
+    if not seeded:
+        raise ValueError("plot_seed_holes: no row has a seed (run bench.neural_ablation --seeds N)")
+    objects = list(dict.fromkeys(r["object"] for r in seeded))
+    fig, axes = plt.subplots(1, len(objects), figsize=(4.0 * len(objects), 3.6), squeeze=False)
+    for ax, obj in zip(axes[0], objects, strict=True):
+        mine = [r for r in seeded if r["object"] == obj]
+        variants = list(dict.fromkeys(r["variant"] for r in mine))
+        for j, (key, label, marker) in enumerate(SEED_RATES):
+            for x, v in enumerate(variants):
+                ys = [
+                    float(r[key]) for r in mine if r["variant"] == v and isinstance(r.get(key), int | float)
+                ]
+                xs = (
+                    x + (j - 1) * 0.22 + np.linspace(-0.05, 0.05, len(ys))
+                    if len(ys) > 1
+                    else [x + (j - 1) * 0.22]
+                )
+                ax.scatter(xs, ys, marker=marker, color=f"C{j}", label=label if x == 0 else None, s=28)
+        ax.set_xticks(range(len(variants)), variants)
+        ax.set_title(obj)
+        ax.set_ylabel("hole rate (5 mm), true placement")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m bench.plots seeds JSON [JSON ...] --out PNG``: :func:`plot_seed_holes` of
+    :mod:`bench.neural_ablation` result files (their ``rows``)."""
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    sub = ap.add_subparsers(dest="what", required=True)
+    seeds = sub.add_parser("seeds", help="the hole rates of bench.neural_ablation --seeds runs, per seed")
+    seeds.add_argument("json", nargs="+", type=Path)
+    seeds.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+    rows: list[dict[str, Any]] = []
+    for p in args.json:
+        try:
+            rows += json.loads(p.read_text(encoding="utf-8"))["rows"]
+        except (OSError, ValueError, KeyError) as exc:
+            raise SystemExit(
+                f"{p}: not a bench.neural_ablation result file ({type(exc).__name__}: {exc})"
+            ) from exc
+    try:
+        print(plot_seed_holes(rows, args.out))
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+
+
+if __name__ == "__main__":
+    main()

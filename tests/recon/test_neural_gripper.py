@@ -3,6 +3,8 @@ and rays that end before the box exit (``render(..., t_max=...)``)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -330,3 +332,35 @@ def test_seed_summary_is_the_mean_and_sample_sd_over_the_seeds_of_each_variant()
     assert row["hole_rate_mean"] == pytest.approx(0.05)
     assert row["hole_rate_sd"] == pytest.approx(np.std([0.02, 0.04, 0.09], ddof=1))
     assert "floater_rate_mean" not in row
+
+
+def test_plot_seed_holes_draws_the_seeded_rows_and_refuses_rows_without_seeds(tmp_path: Path) -> None:
+    """``bench.plots.plot_seed_holes`` writes one panel per object from the rows that have a seed
+    (the tsdf row has none), and names the problem when no row has one."""
+    from PIL import Image
+
+    from bench.plots import main, plot_seed_holes
+
+    rows: list[dict[str, object]] = [{"object": "can", "variant": "tsdf", "hole_rate_true_pose": 0.0}]
+    for obj in ("can", "bowl"):
+        for v in ("ii_alpha", "iii_gripper"):
+            for seed in range(3):
+                rows.append(
+                    {
+                        "object": obj,
+                        "variant": v,
+                        "seed": seed,
+                        "hole_rate_true_pose": 0.03 + 0.01 * seed,
+                        "gripper_only_hole_rate_true_pose": 0.1,
+                        "elsewhere_hole_rate_true_pose": float("nan") if seed == 2 else 0.02,
+                    }
+                )
+    png = plot_seed_holes(rows, tmp_path / "seeds.png")
+    w, h = Image.open(png).size
+    assert w > 1.8 * h  # two panels side by side
+    with pytest.raises(ValueError, match="no row has a seed"):
+        plot_seed_holes(rows[:1], tmp_path / "none.png")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json", encoding="utf-8")
+    with pytest.raises(SystemExit, match=r"bad\.json: not a bench\.neural_ablation result file"):
+        main(["seeds", str(bad), "--out", str(tmp_path / "x.png")])
