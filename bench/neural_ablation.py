@@ -40,9 +40,11 @@ same scores for comparison.
 ``--seeds N`` trains each variant with seeds 0..N-1 (the training's chance only, on the same scan:
 the yardstick a difference between variants is read against) and adds their mean and standard
 deviation per variant (:func:`seed_summary`), and a picture of the hole rates per seed
-(``--png``/``neural_ablation_seeds.png``, :func:`bench.plots.plot_seed_holes`). ``--init-density`` sets the fog every variant's grid
-starts from (default: the backend's), the prior of the space no ray trains (docs/neural.md). ``--capture loop`` scans with the scan loop (two
-display grasps and regrasps, :func:`bench.recon.capture_by_loop`) instead of the scripted single
+(``--png``/``neural_ablation_seeds.png``, :func:`bench.plots.plot_seed_holes`). ``--neural
+FIELD=VALUE`` (repeatable) sets any :class:`NeuralConfig` field for every variant (the variants' own
+switches win, and ``--seeds`` the seed). ``--init-density`` sets the fog every variant's grid starts
+from (default: the backend's), the prior of the space no ray trains (docs/neural.md). ``--capture
+loop`` scans with the scan loop (two display grasps and regrasps, :func:`bench.recon.capture_by_loop`) instead of the scripted single
 grasp. Per variant also the held-out object pixels' rendered opacity, holes and PSNR
 (:func:`rendered_object`), and the thesis' own picture of what (iii) fixes (its figure 5.1, (h)
 against (i)) as a number: the opacity the field renders where the gripper hides the object in
@@ -73,12 +75,20 @@ from bench.objects import object_sources
 from bench.recon import _reference, capture_by_loop, capture_object
 from bench.report import markdown_table, write_results
 from recon.backends import FusionInput
-from recon.backends.neural import SURFACES, NeuralBackend, NeuralConfig, training_frames
+from recon.backends.neural import (
+    SURFACES,
+    NeuralBackend,
+    NeuralConfig,
+    neural_config,
+    parse_settings,
+    training_frames,
+)
 from recon.dataset import ScanDataset, read_matrix
 from recon.mesh import MeshConfig, build_mesh, load_mesh
 from recon.metrics import MetricsConfig, evaluate
 from recon.pipeline import ReconConfig, _read_masks, reconstruct
 from recon.segmentation import gripper_depths, gripper_volume_O
+from robot.errors import InvalidInputError
 from robot.transforms import invert, transform_points
 
 VARIANTS: dict[str, dict[str, Any]] = {
@@ -693,6 +703,14 @@ def main(argv: list[str] | None = None) -> None:
         " the autonomous scan loop (two near-perpendicular display grasps and regrasps, the product's scan)",
     )
     ap.add_argument(
+        "--neural",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="a NeuralConfig setting for every variant (VALUE as JSON, else a string; repeatable); the"
+        " variants' own switches (alpha_transparent, exclude_gripper, depth_weight, ...) win",
+    )
+    ap.add_argument(
         "--seeds",
         type=int,
         default=1,
@@ -728,6 +746,10 @@ def main(argv: list[str] | None = None) -> None:
         sdf_beta=args.sdf_beta,
         surface=NeuralConfig.surface if args.surface == "both" else args.surface,
     )
+    try:
+        cfg = neural_config({**asdict(cfg), **parse_settings(args.neural)})
+    except InvalidInputError as exc:
+        ap.error(str(exc))
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="bench_neural_") as tmp:
         work = args.work or Path(tmp)

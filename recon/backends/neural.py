@@ -37,8 +37,9 @@ available, with no change.
 
 from __future__ import annotations
 
+import json
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -224,6 +225,22 @@ def neural_config(values: Mapping[str, Any]) -> NeuralConfig:
             f"neural: unknown setting(s) {', '.join(bad)}; known: {', '.join(sorted(known))}"
         )
     return NeuralConfig(**dict(values))
+
+
+def parse_settings(items: Sequence[str]) -> dict[str, Any]:
+    """``["iterations=800", "alpha_transparent=false"]`` -> ``{"iterations": 800, ...}`` (each VALUE
+    read as JSON, else kept as a string), for :func:`neural_config`; an item without ``=`` or
+    without a name is an :class:`InvalidInputError` naming it."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise InvalidInputError(f"neural: expected FIELD=VALUE, got {item!r}")
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out
 
 
 def training_frames(n: int, max_frames: int) -> list[int]:

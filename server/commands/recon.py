@@ -48,16 +48,13 @@ def reconstruct_command(
 
 def _settings(items: list[str]) -> dict[str, object]:
     """``["iterations=800", "alpha_transparent=false"]`` -> ``{"iterations": 800, ...}``."""
-    out: dict[str, object] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            raise typer.BadParameter(f"expected FIELD=VALUE, got {item!r}", param_hint="--neural")
-        try:
-            out[key.strip()] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key.strip()] = value
-    return out
+    from recon.backends.neural import parse_settings
+    from robot.errors import InvalidInputError
+
+    try:
+        return parse_settings(items)
+    except InvalidInputError as exc:
+        raise typer.BadParameter(str(exc).removeprefix("neural: "), param_hint="--neural") from exc
 
 
 def eval_command(

@@ -89,6 +89,18 @@ def test_neural_config_from_a_mapping_names_unknown_settings() -> None:
         neural_config({"itterations": 7})
 
 
+def test_settings_from_strings_read_json_values_and_name_a_malformed_item() -> None:
+    """``parse_settings`` (the CLI's and the ablation bench's ``--neural FIELD=VALUE``)."""
+    from recon.backends.neural import parse_settings
+    from robot.errors import InvalidInputError
+
+    got = parse_settings(["iterations=800", "alpha_transparent=false", "surface=density", " seed = 3"])
+    assert got == {"iterations": 800, "alpha_transparent": False, "surface": "density", "seed": 3}
+    for bad in ("resolution", "=3"):
+        with pytest.raises(InvalidInputError, match=f"expected FIELD=VALUE, got '{bad}'"):
+            parse_settings(["iterations=1", bad])
+
+
 def test_neural_is_registered() -> None:
     assert "neural" in BACKENDS.names()
     from recon.backends.neural import NeuralBackend
