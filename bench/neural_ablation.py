@@ -59,6 +59,7 @@ import argparse
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -223,6 +224,32 @@ def surface_rates(
         out["gripper_only_hole_rate"] = float((dg[only] > tol_m).mean()) if only.any() else float("nan")
         out["elsewhere_hole_rate"] = float((dg[~only] > tol_m).mean()) if (~only).any() else float("nan")
     return out
+
+
+STARTS = ("fog", "reference")
+"""What every variant's field starts as: ``fog``, the backend's uniform ``init_density``; ``reference``
+(a diagnostic, it needs ground truth), the true shape (:func:`reference_solid`): what the loss does
+from the right geometry, apart from how training finds it."""
+
+
+def reference_solid(
+    reference: trimesh.Trimesh, X_ref_O: np.ndarray, pitch_m: float = 0.0007
+) -> Callable[[np.ndarray], np.ndarray]:
+    """The inside of the reference as a test on points (N, 3) in O, the reference placed by
+    ``X_ref_O`` (maps O to the reference's frame): the surface voxelised at ``pitch_m`` and its
+    enclosed voxels filled (the YCB meshes are not watertight, so ``contains`` is unreliable; an
+    open shape such as the bowl keeps its wall only)."""
+    vox = reference.voxelized(pitch_m)
+    solid = ndimage.binary_fill_holes(vox.matrix)
+
+    def inside(points_O: np.ndarray) -> np.ndarray:
+        ijk = np.round(vox.points_to_indices(transform_points(X_ref_O, points_O))).astype(int)
+        ok = ((ijk >= 0) & (ijk < np.array(solid.shape))).all(1)
+        out = np.zeros(len(ijk), bool)
+        out[ok] = solid[tuple(ijk[ok].T)]
+        return out
+
+    return inside
 
 
 def true_placement(ds: ScanDataset, inputs: FusionInput, frames: list[int]) -> np.ndarray | None:
@@ -470,6 +497,7 @@ def run_object(
     variants: list[str] | None = None,
     capture: str = "scripted",
     seeds: tuple[int, ...] = (0,),
+    start: str = "fog",
 ) -> list[dict[str, Any]]:
     """Capture, reconstruct with tsdf, train the four variants and score them (``masks``: see
     :func:`fusion_input`; the tsdf row always uses the pipeline's): one row per variant and surface
@@ -477,7 +505,9 @@ def run_object(
     the same trained field; ``variants``: the names of :data:`VARIANTS` and :data:`EXTRA_VARIANTS` to
     train, default the four of :data:`VARIANTS`; ``seeds``: each variant is trained once per seed, the
     training's only source of chance, ray batches and background colours; a row per seed, the
-    renders from the first)."""
+    renders from the first; ``start``: see :data:`STARTS`)."""
+    if start not in STARTS:
+        raise ValueError(f"unknown start {start!r}; known: {', '.join(STARTS)}")
     scan = work / f"scan_{label}" if capture == "scripted" else work / f"scan_{label}_loop"
     if not (scan / "meta.json").is_file():
         if capture == "scripted":
@@ -525,6 +555,11 @@ def run_object(
         invert(np.asarray(rows[0]["X_ref_raw"])),  # X_ref_raw maps O to the reference's frame
         np.asarray(trimesh.sample.sample_surface(ref, 400_000, seed=0)[0]),
     )
+    shape = None
+    if start == "reference":
+        if X_true is None:
+            raise ValueError(f"{scan}: --start reference needs the simulator's true poses (ground_truth/)")
+        shape = reference_solid(ref, X_true)
     trained: dict[str, NeuralBackend] = {}
     surfaces = [cfg.surface] + [h for h in SURFACES if h != cfg.surface] if both_surfaces else [cfg.surface]
     known = {**VARIANTS, **EXTRA_VARIANTS}
@@ -532,7 +567,7 @@ def run_object(
     for name, switches in chosen.items():
         for seed in seeds:
             vc = NeuralConfig(**{**asdict(cfg), **switches, "seed": seed})
-            b = NeuralBackend(vc)
+            b = NeuralBackend(vc, start=shape)
             t0 = time.perf_counter()
             res = b.reconstruct(
                 inputs, progress=lambda f, s: print(f"    {s}", flush=True) if "00/" in s else None
@@ -567,6 +602,7 @@ def run_object(
                     "surface": how,
                     "masks": masks,
                     "capture": capture,
+                    "start": start,
                     **score(surf.vertices, surf.faces, surf.vertex_observed, ref, samples, inputs, frames),
                 }
                 # the same rates with the reference placed as for the tsdf row: every variant shares the
@@ -696,6 +732,13 @@ def main(argv: list[str] | None = None) -> None:
         " the backend's default first)",
     )
     ap.add_argument(
+        "--start",
+        choices=STARTS,
+        default="fog",
+        help="what every variant's field starts as: the backend's uniform fog, or (a diagnostic, needs the"
+        " simulator's ground truth) the reference's true shape, dense inside and empty outside",
+    )
+    ap.add_argument(
         "--capture",
         choices=CAPTURES,
         default="scripted",
@@ -770,6 +813,7 @@ def main(argv: list[str] | None = None) -> None:
                         variants,
                         args.capture,
                         tuple(range(args.seeds)),
+                        args.start,
                     )
                 )
             except Exception as exc:

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -252,8 +252,24 @@ def training_frames(n: int, max_frames: int) -> list[int]:
 class NeuralBackend:
     """The ``neural`` backend (see the module docstring)."""
 
-    def __init__(self, config: NeuralConfig) -> None:
+    def __init__(
+        self,
+        config: NeuralConfig,
+        start: Callable[[F64], NDArray[np.bool_]] | None = None,
+        start_density: tuple[float, float] = (3.0, 0.001),
+    ) -> None:
+        """``start`` (a diagnostic, off by default): the field starts as this shape instead of the
+        uniform fog, density ``start_density[0]`` per voxel at the grid points ``start`` says are
+        inside (points (N, 3) in O, m) and ``start_density[1]`` elsewhere (density mode only), so a
+        benchmark can ask what the loss does from a known shape, e.g. the true one
+        (``bench.neural_ablation --start reference``)."""
+        if start is not None and config.sdf_beta > 0:
+            raise InvalidInputError("neural: a start shape needs density mode (sdf_beta 0)")
+        if start is not None and not all(d > 0 for d in start_density):
+            raise InvalidInputError(f"neural: start densities must be > 0, got {start_density}")
         self.config = config
+        self.start = start
+        self.start_density = start_density
         self.field: Any = None
         """The trained :class:`~recon.backends.neural_field.GridField` after :meth:`reconstruct`."""
         self._trained: tuple[list[int], dict[str, Any], tuple[Any, ...]] | None = None
@@ -317,6 +333,19 @@ class NeuralBackend:
             "alpha": np.stack(alpha),
         }
 
+    def _start_field(self, field: Any) -> None:
+        """Set the starting density grid from :attr:`start` (see :meth:`__init__`)."""
+        import torch
+
+        from recon.backends.neural_field import inverse_softplus
+
+        assert self.start is not None
+        pts = field.grid_points().reshape(-1, 3).cpu().numpy().astype(np.float64)
+        inside = np.asarray(self.start(pts), bool).reshape(field.shape)
+        d_in, d_out = (inverse_softplus(d) for d in self.start_density)
+        raw = np.where(inside, d_in, d_out).astype(np.float32)
+        field.density_raw.data.copy_(torch.as_tensor(raw, device=field.density_raw.device)[None, None])
+
     def reconstruct(self, inputs: FusionInput, progress: Progress | None = None) -> BackendResult:
         """Train the field on the frames and extract its surface in O (see the module docstring)."""
         import torch
@@ -366,6 +395,8 @@ class NeuralBackend:
             device=dev,
             sdf_beta=c.sdf_beta if sdf else None,
         )
+        if self.start is not None:
+            self._start_field(field)
         lr_geom = c.lr_sdf if sdf else c.lr_density
         upsample_it = int(c.upsample_at * c.iterations) if coarse != fine else -1
 

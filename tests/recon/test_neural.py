@@ -180,3 +180,30 @@ def test_recon_config_neural_section_reaches_the_backend(
     info = json.loads((out / "stages" / "fusion.json").read_text())["info"]
     assert info["iterations"] == 150 and max(info["grid_shape"]) == 40, info
     assert rep["backend"] == "neural" and rep["watertight"], rep
+
+
+def test_a_start_shape_replaces_the_fog_and_is_checked() -> None:
+    """``NeuralBackend(config, start=...)``: the field starts dense inside the shape and empty
+    outside (``bench.neural_ablation --start reference``); SDF mode or a non-positive density is
+    refused by name."""
+    from recon.backends.neural import NeuralBackend
+    from robot.errors import InvalidInputError
+
+    def ball(p: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(p, axis=1) < R
+
+    cfg = NeuralConfig(resolution=32, coarse_resolution=32, iterations=1, rays_per_batch=256, device="cpu")
+    b = NeuralBackend(cfg, start=ball, start_density=(3.0, 0.001))
+    b.reconstruct(sphere_scene(n_views=8, size=64))
+    pts = torch.tensor(
+        [[0.0, 0.0, 0.0], [0.0, 0.0, 0.6 * R], [0.8 * R, 0.8 * R, 0.0], [0.0, -0.8 * R, -0.8 * R]]
+    )
+    d = b.field.query_density(pts).detach().numpy()
+    assert (d[:2] > 2.0).all() and (d[2:] < 0.01).all(), d  # one Adam step from (3, 0.001)
+    fog = NeuralBackend(cfg)
+    fog.reconstruct(sphere_scene(n_views=8, size=64))
+    assert abs(float(fog.field.query_density(pts[:1])[0]) - cfg.init_density) < 0.05  # the fog start
+    with pytest.raises(InvalidInputError, match="density mode"):
+        NeuralBackend(NeuralConfig(sdf_beta=1.0), start=ball)
+    with pytest.raises(InvalidInputError, match="must be > 0"):
+        NeuralBackend(cfg, start=ball, start_density=(3.0, 0.0))
