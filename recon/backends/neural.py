@@ -341,7 +341,12 @@ class NeuralBackend:
 
         assert self.start is not None
         pts = field.grid_points().reshape(-1, 3).cpu().numpy().astype(np.float64)
-        inside = np.asarray(self.start(pts), bool).reshape(field.shape)
+        inside = np.asarray(self.start(pts), bool)
+        if inside.shape != (len(pts),):
+            raise InvalidInputError(
+                f"neural: the start shape answered {inside.shape} for {len(pts)} points; one bool per point expected"
+            )
+        inside = inside.reshape(field.shape)
         d_in, d_out = (inverse_softplus(d) for d in self.start_density)
         raw = np.where(inside, d_in, d_out).astype(np.float32)
         field.density_raw.data.copy_(torch.as_tensor(raw, device=field.density_raw.device)[None, None])

@@ -207,3 +207,5 @@ def test_a_start_shape_replaces_the_fog_and_is_checked() -> None:
         NeuralBackend(NeuralConfig(sdf_beta=1.0), start=ball)
     with pytest.raises(InvalidInputError, match="must be > 0"):
         NeuralBackend(cfg, start=ball, start_density=(3.0, 0.0))
+    with pytest.raises(InvalidInputError, match="one bool per point"):
+        NeuralBackend(cfg, start=lambda p: ball(p)[:-1]).reconstruct(sphere_scene(n_views=8, size=64))
