@@ -202,7 +202,7 @@ def test_a_start_shape_replaces_the_fog_and_is_checked() -> None:
     assert (d[:2] > 2.0).all() and (d[2:] < 0.01).all(), d  # one Adam step from (3, 0.001)
     fog = NeuralBackend(cfg)
     fog.reconstruct(sphere_scene(n_views=8, size=64))
-    assert abs(float(fog.field.query_density(pts[:1])[0]) - cfg.init_density) < 0.05  # the fog start
+    assert abs(float(fog.field.query_density(pts[:1]).detach()[0]) - cfg.init_density) < 0.05  # the fog start
     with pytest.raises(InvalidInputError, match="density mode"):
         NeuralBackend(NeuralConfig(sdf_beta=1.0), start=ball)
     with pytest.raises(InvalidInputError, match="must be > 0"):
