@@ -43,7 +43,10 @@ deviation per variant (:func:`seed_summary`), and a picture of the hole rates pe
 (``--png``/``neural_ablation_seeds.png``, :func:`bench.plots.plot_seed_holes`). ``--neural
 FIELD=VALUE`` (repeatable) sets any :class:`NeuralConfig` field for every variant (the variants' own
 switches win, and ``--seeds`` the seed). ``--init-density`` sets the fog every variant's grid starts
-from (default: the backend's), the prior of the space no ray trains (docs/neural.md). ``--capture
+from (default: the backend's), the prior of the space no ray trains (docs/neural.md); ``--start
+reference`` (a diagnostic, with ground truth) starts them from the reference's true shape instead
+(:func:`reference_solid`, ``NeuralBackend(start=...)``): what the loss does from the right geometry,
+apart from where training from the fog lands. ``--capture
 loop`` scans with the scan loop (two display grasps and regrasps, :func:`bench.recon.capture_by_loop`) instead of the scripted single
 grasp. Per variant also the held-out object pixels' rendered opacity, holes and PSNR
 (:func:`rendered_object`), and the thesis' own picture of what (iii) fixes (its figure 5.1, (h)
