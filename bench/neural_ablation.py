@@ -563,6 +563,9 @@ def run_object(
         if X_true is None:
             raise ValueError(f"{scan}: --start reference needs the simulator's true poses (ground_truth/)")
         shape = reference_solid(ref, X_true)
+    # the raw surfaces, for a look at where their floaters and holes are (work/surfaces_LABEL/)
+    keep = work / (f"surfaces_{label}" if capture == "scripted" else f"surfaces_{label}_loop")
+    keep.mkdir(exist_ok=True)
     trained: dict[str, NeuralBackend] = {}
     surfaces = [cfg.surface] + [h for h in SURFACES if h != cfg.surface] if both_surfaces else [cfg.surface]
     known = {**VARIANTS, **EXTRA_VARIANTS}
@@ -592,12 +595,8 @@ def run_object(
                 surface_s = (
                     res.info["wall_s"] - res.info["train_s"] if surf is res else time.perf_counter() - t1
                 )
-                # the raw surface, for a look at where its floaters and holes are (work/surfaces_LABEL/)
-                keep = work / (f"surfaces_{label}" if capture == "scripted" else f"surfaces_{label}_loop")
-                keep.mkdir(exist_ok=True)
-                trimesh.Trimesh(surf.vertices, surf.faces, process=False).export(
-                    keep / f"{tag}_{how}_{masks}.ply"
-                )
+                mesh = trimesh.Trimesh(surf.vertices, surf.faces, process=False)
+                mesh.export(keep / f"{tag}_{how}_{masks}.ply")
                 row = {
                     "object": label,
                     "variant": name,
@@ -611,7 +610,7 @@ def run_object(
                 # the same rates with the reference placed as for the tsdf row: every variant shares the
                 # poses, so this placement does not depend on how well a poor surface registers
                 tsdf_pose = surface_rates(
-                    trimesh.Trimesh(surf.vertices, surf.faces, process=False),
+                    mesh,
                     ref,
                     np.asarray(rows[0]["X_ref_raw"]),
                     samples,
@@ -621,7 +620,7 @@ def run_object(
                 row.update({f"{k}_tsdf_pose": v for k, v in tsdf_pose.items()})
                 if X_true is not None:
                     true_pose = surface_rates(
-                        trimesh.Trimesh(surf.vertices, surf.faces, process=False),
+                        mesh,
                         ref,
                         X_true,
                         samples,
@@ -835,12 +834,13 @@ def main(argv: list[str] | None = None) -> None:
         with args.json.with_suffix(".md").open("a", encoding="utf-8") as fh:
             fh.write(f"\n## Over the seeds\n\n{table}\n")
         print(f"\nover the seeds:\n{table}")
-        from bench.plots import plot_seed_holes
+        if args.png is not None:
+            from bench.plots import plot_seed_holes
 
-        try:  # after the results are written: a failed picture must not lose them
-            print(f"  seeds: {plot_seed_holes(rows, args.png / 'neural_ablation_seeds.png')}")
-        except Exception as exc:
-            print(f"  seeds plot failed: {type(exc).__name__}: {exc}", flush=True)
+            try:  # after the results are written: a failed picture must not lose them
+                print(f"  seeds: {plot_seed_holes(rows, args.png / 'neural_ablation_seeds.png')}")
+            except Exception as exc:
+                print(f"  seeds plot failed: {type(exc).__name__}: {exc}", flush=True)
 
 
 if __name__ == "__main__":

@@ -61,22 +61,22 @@ def pixel_classes(inputs: FusionInput, f: int, dilate_px: int) -> dict[str, np.n
 def box_entry(inputs: FusionInput, f: int, X_RO: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Per pixel of frame ``f`` (flat, H*W), the camera depth (m along the camera z) at which its ray
     enters the box ``[lo, hi]`` given in the frame ``R`` (``X_RO`` maps points in O to R), inf where
-    the ray misses it (the slab method, every pixel at once)."""
+    the ray misses it (the backend's slab test, :func:`recon.backends.neural_render.ray_box`, every
+    pixel at once, in float64)."""
+    import torch
+
+    from recon.backends.neural_render import Rays, ray_box
+
     H, W = inputs.depth_m[f].shape
     v, u = np.mgrid[0:H, 0:W]
     d_C = np.stack([u.ravel(), v.ravel(), np.ones(H * W)], 1) @ np.linalg.inv(inputs.K).T  # camera z = 1
     X_RC = X_RO @ invert(inputs.X_CO[f])
-    o = X_RC[:3, 3]
-    d = d_C @ X_RC[:3, :3].T  # the ray o + t d reaches camera depth t
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t0 = (lo - o) / d
-        t1 = (hi - o) / d
-    t_near = np.where(np.isnan(t0), -np.inf, np.minimum(t0, t1)).max(1)
-    t_far = np.where(np.isnan(t1), np.inf, np.maximum(t0, t1)).min(1)
-    # a ray parallel to a slab's faces crosses it everywhere (inf/-inf bounds) or nowhere
-    outside = ((d == 0) & ((o < lo) | (o > hi))).any(1)
-    hit = (t_far > np.maximum(t_near, 0.0)) & ~outside
-    return np.where(hit, np.maximum(t_near, 0.0), np.inf)
+    d = torch.as_tensor(d_C @ X_RC[:3, :3].T)  # the ray o + t d reaches camera depth t
+    o = torch.as_tensor(X_RC[:3, 3]).expand_as(d)
+    t_near, t_far = ray_box(
+        Rays(o, d), torch.as_tensor(lo, dtype=d.dtype), torch.as_tensor(hi, dtype=d.dtype)
+    )
+    return np.where((t_far > t_near).numpy(), t_near.numpy(), np.inf)
 
 
 def region_rays(

@@ -158,8 +158,8 @@ def rendered_frames(
     Ks[:2] /= stride  # pixel (u', v') of the rendered frame is pixel (stride u', stride v')
     frames = [idx[k] for k in keep]
     free_px = np.asarray(pools["measured_free"], bool)[keep][:, ::stride, ::stride]
-    for k, i in enumerate(frames):  # the fingers' pixels: at least the free space the camera measured
-        where = free_px[k]
+    for k, (i, where) in enumerate(zip(frames, free_px, strict=True)):
+        # the fingers' pixels: at least the free space the camera measured
         if where.any():
             depth[k][where] = np.maximum(depth[k][where], free_depth(inputs, i, stride)[where])
     return FusionInput(
